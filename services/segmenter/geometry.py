@@ -42,12 +42,12 @@ def back_project(depth_m: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics)
 
 def remove_planes(points: np.ndarray, distance_m: float, iterations: int, max_planes: int,
                   min_fraction: float, sample_points: int, seed: int,
-                  min_extent_m: float = float("inf"), min_extent_fraction: float = 0.01
-                  ) -> tuple[np.ndarray, list[np.ndarray]]:
+                  min_extent_m: float = float("inf"), min_extent_fraction: float = 0.01,
+                  max_behind_fraction: float = 1.0) -> tuple[np.ndarray, list[np.ndarray]]:
     """Find up to ``max_planes`` large planes (table, back wall) and cut them away.
 
     RANSAC (open3d ``segment_plane``) runs on an evenly strided subsample of
-    at most ``sample_points`` of the points still kept, because the plane
+    at most ``sample_points`` of the points still searched, because the plane
     model is found as reliably from a few thousand points as from all of
     them; inliers are then counted on all points.  A plane is accepted only
     if it holds at least ``min_fraction`` of all points, so that the face of
@@ -55,20 +55,27 @@ def remove_planes(points: np.ndarray, distance_m: float, iterations: int, max_pl
     least ``min_extent_fraction`` of them spread over more than
     ``min_extent_m`` (the diagonal of the inliers' bounding box): a strip of
     wall at the image edge is small in the image but larger than any object
-    face.  Each plane is
-    oriented with the camera on its positive side and only points more than
-    ``distance_m`` on that side survive: this drops the plane and anything
-    under the table or behind the wall.
+    face.  Each plane is oriented with the camera on its positive side and
+    only points more than ``distance_m`` on that side survive: this drops the
+    plane and anything under the table or behind the wall.
+
+    A support surface has the scene in front of it. A plane with more than
+    ``max_behind_fraction`` of the other kept points behind it (farther than
+    ``distance_m`` on the side away from the camera) is an object's face
+    filling much of a close-up view (an object-centred crop): it is not
+    removed, its inliers are left out of the search, and the search goes on,
+    trying at most ``2 * max_planes`` planes in all.
 
     Returns (keep (N,) bool, planes: list of (4,) [a, b, c, d] with unit
     normal, a x + b y + c z + d > 0 on the camera side).
     """
     keep = np.ones(len(points), dtype=bool)
+    searched = keep.copy()
     planes: list[np.ndarray] = []
     min_inliers = max(3, int(np.ceil(min_fraction * len(points))))
-    for k in range(max_planes):
-        candidates = np.flatnonzero(keep)
-        if len(candidates) < min_inliers:
+    for k in range(2 * max_planes):
+        candidates = np.flatnonzero(searched)
+        if len(planes) == max_planes or len(candidates) < min_inliers:
             break
         sample = candidates[:: max(1, len(candidates) // sample_points)]
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[sample]))
@@ -81,7 +88,7 @@ def remove_planes(points: np.ndarray, distance_m: float, iterations: int, max_pl
         if plane[3] < 0:  # the camera (origin) has signed distance d: make it positive
             plane = -plane
         signed = points @ plane[:3] + plane[3]
-        inliers = keep & (np.abs(signed) <= distance_m)
+        inliers = searched & (np.abs(signed) <= distance_m)
         n_inliers = np.count_nonzero(inliers)
         if n_inliers < min_inliers:
             if n_inliers < max(3, min_extent_fraction * len(points)):
@@ -89,8 +96,13 @@ def remove_planes(points: np.ndarray, distance_m: float, iterations: int, max_pl
             span = points[inliers].max(axis=0) - points[inliers].min(axis=0)
             if np.linalg.norm(span) < min_extent_m:
                 break
+        others = keep & (np.abs(signed) > distance_m)
+        if np.count_nonzero(others & (signed < 0)) > max_behind_fraction * max(np.count_nonzero(others), 1):
+            searched &= ~inliers
+            continue
         planes.append(plane)
         keep &= signed > distance_m
+        searched &= keep
     return keep, planes
 
 

@@ -72,6 +72,9 @@ class SegmenterParams:
     a wall strip at the image edge, larger than any object face."""
     min_plane_extent_fraction: float = 0.01
     """See min_plane_extent_m (fraction of the valid points)."""
+    max_plane_behind_fraction: float = 0.2
+    """A plane with more than this fraction of the other points behind it is an object's face, not a support
+    (a close-up or object-centred crop), and is kept (see geometry.remove_planes)."""
     plane_sample_points: int = 2000
     """RANSAC runs on an evenly strided subsample of about this many points (count)."""
     voxel_m: float = 0.015
@@ -136,7 +139,8 @@ def label_convex_segments(frame: Frame, params: SegmenterParams) -> tuple[np.nda
     points, pixel = back_project(depth_m, valid, frame.intrinsics)
     keep, _ = remove_planes(points, params.plane_distance_m, params.plane_iterations, params.max_planes,
                             params.min_plane_fraction, params.plane_sample_points, params.seed,
-                            params.min_plane_extent_m, params.min_plane_extent_fraction)
+                            params.min_plane_extent_m, params.min_plane_extent_fraction,
+                            params.max_plane_behind_fraction)
     background.ravel()[pixel[~keep]] = True
     points, pixel = points[keep], pixel[keep]
     if len(points) == 0:
