@@ -181,3 +181,125 @@ def write_folder(root: str, videos: dict[str, tuple[int, ...]] | None = None, fr
             with open(os.path.join(root, "labels.csv"), "w") as fh:
                 fh.write(f"{by[:-1]},category\n" + "".join(f"{k},{v}\n" for k, v in labels.items()))
     return root
+
+
+# ------------------------------------------------------------------ from rendered recordings
+# The writers above draw flat boxes, enough to check reading; these write a
+# `rws synth` recording (rendered RGB-D with a table, shading and sensor noise)
+# into a published layout, so that automatic segmentation has real scenes to work on.
+
+def _videos(recording: str):
+    """(frames, truths) of each video of ``recording``, one video at a time."""
+    from common.recording import iter_recording
+    video, frames, truths = None, [], []
+    for frame, truth in iter_recording(recording):
+        if frame.video_id != video and frames:
+            yield frames, truths
+            frames, truths = [], []
+        video = frame.video_id
+        frames.append(frame)
+        truths.append(truth)
+    if frames:
+        yield frames, truths
+
+
+def crop_window(mask: np.ndarray, margin: float = 0.25) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1): the mask's bounding box grown by ``margin`` of its size on each side, inside the image."""
+    h, w = mask.shape
+    ys, xs = np.nonzero(mask)
+    if not len(xs):
+        return 0, 0, w, h
+    grow_x, grow_y = int(margin * (xs.max() - xs.min() + 1)), int(margin * (ys.max() - ys.min() + 1))
+    return (max(int(xs.min()) - grow_x, 0), max(int(ys.min()) - grow_y, 0),
+            min(int(xs.max()) + 1 + grow_x, w), min(int(ys.max()) + 1 + grow_y, h))
+
+
+def ping_pong(n_source: int, n_out: int) -> list[int]:
+    """Frame order 0, 1, .., n-1, n-2, .., 1, 0, 1, ... of length ``n_out`` (a turntable seen again)."""
+    cycle = list(range(n_source)) + list(range(n_source - 2, 0, -1))
+    return [cycle[i % len(cycle)] for i in range(n_out)]
+
+
+def recording_to_rgbd_object(recording: str, root: str, margin: float = 0.25,
+                             frames_per_video: int | None = None) -> int:
+    """A one-object-per-video recording (turntable preset) as an RGB-D Object tree; returns frames written.
+
+    Each frame becomes a crop around the object, its box grown by ``margin`` (_crop, _depthcrop,
+    _maskcrop, _loc.txt with the crop's corner); instances are numbered within
+    their category in order of appearance, videos within their instance. With
+    ``frames_per_video`` a video's frames are played forth and back to that length.
+    The reader assumes the Kinect's 640x480 camera, so render the recording at 640x480.
+    """
+    from common.recording import read_info
+    names = read_info(recording).category_names
+    numbers: dict[int, dict[int, int]] = {}   # category -> recording instance id -> number in the category
+    videos_seen: dict[int, int] = {}
+    written = 0
+    for frames, truths in _videos(recording):
+        (instance, category), = truths[0].instance_category.items()
+        n = numbers.setdefault(category, {}).setdefault(instance, len(numbers[category]) + 1)
+        videos_seen[instance] = v = videos_seen.get(instance, 0) + 1
+        name = names[category]
+        folder = os.path.join(root, name, f"{name}_{n}")
+        os.makedirs(folder, exist_ok=True)
+        order = ping_pong(len(frames), frames_per_video) if frames_per_video else range(len(frames))
+        for out_index, i in enumerate(order, start=1):
+            x0, y0, x1, y1 = crop_window(truths[i].instance_mask == instance, margin)
+            stem = os.path.join(folder, f"{name}_{n}_{v}_{out_index}_")
+            write_png(stem + "crop.png", frames[i].color[y0:y1, x0:x1])
+            write_png(stem + "depthcrop.png", frames[i].depth_mm[y0:y1, x0:x1])
+            write_png(stem + "maskcrop.png", (truths[i].instance_mask[y0:y1, x0:x1] == instance).astype(np.uint8) * 255)
+            with open(stem + "loc.txt", "w") as fh:
+                fh.write(f"{x0},{y0}\n")
+            written += 1
+    return written
+
+
+def recording_to_ycb_video(recording: str, root: str, factor_depth: float = 10000.0) -> int:
+    """A recording as a YCB-Video tree, one class per rendered instance ("<category>_<id>"); returns frames."""
+    from common.recording import read_info
+    names = read_info(recording).category_names
+    classes: dict[int, str] = {}
+    written = 0
+    for v, (frames, truths) in enumerate(_videos(recording)):
+        folder = os.path.join(root, "data", f"{v:04d}")
+        for frame, truth in zip(frames, truths):
+            for instance, category in truth.instance_category.items():
+                classes.setdefault(instance, f"{names[category]}_{instance}")
+            stem = os.path.join(folder, f"{frame.index + 1:06d}-")
+            write_png(stem + "color.png", frame.color)
+            write_png(stem + "depth.png", np.rint(frame.depth_mm * (factor_depth / 1000.0)).astype(np.uint16))
+            write_png(stem + "label.png", truth.instance_mask.astype(np.uint8))
+            k = frame.intrinsics
+            present = sorted(set(np.unique(truth.instance_mask)) - {0})
+            scipy.io.savemat(stem + "meta.mat", {
+                "cls_indexes": np.array(present, float).reshape(-1, 1),
+                "intrinsic_matrix": np.array([[k.fx, 0, k.cx], [0, k.fy, k.cy], [0, 0, 1]]),
+                "factor_depth": np.array([[factor_depth]])})
+            written += 1
+    # class id = line number: instance ids of the recording are 1..n
+    with open(os.path.join(root, "classes.txt"), "w") as fh:
+        fh.write("\n".join(classes.get(i, f"unused_{i}") for i in range(1, max(classes) + 1)) + "\n")
+    return written
+
+
+def recording_to_folder(recording: str, root: str) -> int:
+    """A recording in our folder layout: colour, .depth.png, .mask.png, labels.json by instance, intrinsics.json."""
+    from common.recording import read_info
+    names = read_info(recording).category_names
+    labels: dict[str, str] = {}
+    written = 0
+    for frames, truths in _videos(recording):
+        for frame, truth in zip(frames, truths):
+            stem = os.path.join(root, frame.video_id, f"{frame.index:06d}")
+            write_png(stem + ".png", frame.color)
+            write_png(stem + ".depth.png", frame.depth_mm)
+            write_png(stem + ".mask.png", truth.instance_mask.astype(np.uint16))
+            labels.update({str(i): names[c] for i, c in truth.instance_category.items()})
+            written += 1
+    k = frames[0].intrinsics
+    with open(os.path.join(root, "intrinsics.json"), "w") as fh:
+        json.dump(k.as_dict(), fh)
+    with open(os.path.join(root, "labels.json"), "w") as fh:
+        json.dump({"instances": labels}, fh)
+    return written

@@ -145,6 +145,40 @@ def test_eval_on_a_core50_layout(tmp_path):
     assert results["n_categories"] == 2
 
 
+@pytest.fixture(scope="module")
+def rendered_turntable(tmp_path_factory):
+    """2 categories x 2 instances x 2 videos x 4 frames, rendered at the Kinect's 640x480 (RGB-D Object's camera)."""
+    path = str(tmp_path_factory.mktemp("rendered") / "turntable.mcap")
+    generate(preset_config("turntable", seed=3, n_categories=2, instances_per_category=2, videos_per_instance=2,
+                           frames_per_video=4, width=640, height=480), path)
+    return path
+
+
+@pytest.mark.parametrize("layout, write, n_categories", [
+    ("rgbd-object", dataset_fixtures.recording_to_rgbd_object, 2),
+    ("ycb-video", dataset_fixtures.recording_to_ycb_video, 4),      # a YCB class is one object
+    ("folder", dataset_fixtures.recording_to_folder, 2),
+])
+def test_eval_on_a_published_layout_in_both_modes(rendered_turntable, tmp_path, layout, write, n_categories):
+    root = str(tmp_path / layout)
+    n_frames = write(rendered_turntable, root)
+    assert n_frames == 32
+    out = tmp_path / "results.json"
+    assert main(["eval", root, "--dataset", layout, "--seg", "both", "--seeds", "1", "--triplets", "300",
+                 "--epochs", "1", "--extractor", "hog-color", "--no-cache", "--quiet", "--json", str(out)]) == 0
+    results = json.loads(out.read_text())
+    assert results["n_categories"] == n_categories and "modes_skipped" not in results
+    given, auto = results["modes"]["given"], results["modes"]["auto"]
+    # given: the data set's mask of the one object in each frame; one sequence per video
+    assert given["n_masks"] == 32 and given["n_sequences"] == 8 and given["n_videos"] == 8
+    # auto: every frame segmented from depth and scored against the data set's masks
+    assert auto["segmentation"]["n_frames"] == 32 and auto["segmentation"]["n_gt"] == 32
+    assert auto["segmentation"]["recall"] > 0.5
+    for mode in (given, auto):
+        assert set(mode["methods"]) == {"kmeans", "tracking", "transitive", "rws-binary", "rws-weighted",
+                                        "rws-standard-triplet"}
+
+
 def test_weighted_graph_beats_kmeans_end_to_end(tmp_path):
     """Render, segment (given), track, featurize with the CNN and compare: the paper's claim, small."""
     path = str(tmp_path / "e2e.mcap")
