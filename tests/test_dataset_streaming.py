@@ -1,0 +1,58 @@
+"""A data set folder streamed over Zenoh like a camera: the recorder reads the published layout, `rws record` captures it.
+
+Real processes and a real router on loopback TCP (see live_harness).
+"""
+import numpy as np
+import pytest
+
+import dataset_fixtures
+from common.recording import iter_recording
+from services.recorder.datasets import open_dataset
+from live_harness import Pipeline, wait_until
+
+CORE50_SAMPLE = "/work/shared/data/core50-sample"
+
+
+@pytest.fixture
+def pipeline(tmp_path):
+    p = Pipeline(str(tmp_path))
+    yield p
+    p.close()
+
+
+def stream_and_capture(p: Pipeline, capture: str, *recorder_arguments: str) -> list:
+    p.start("record", capture, "--key", f"{p.keys.namespace}/*/frame", service="record")
+    p.wait_alive("record")
+    p.start("recorder", *recorder_arguments, "--rate", "200")
+    wait_until(lambda: "recorder" in dict(p.processes.exited()), 240, "the data set stream to end")
+    assert dict(p.processes.exited())["recorder"] == 0, f"recorder failed; logs in {p.processes.log_dir}"
+    p.processes.stop("record")
+    return [frame for frame, _ in iter_recording(capture, with_ground_truth=False)]
+
+
+def test_the_real_core50_sample_streams_frame_for_frame(pipeline, tmp_path):
+    captured = stream_and_capture(pipeline, str(tmp_path / "core50.mcap"),
+                                  "--dataset", "core50", "--root", CORE50_SAMPLE)
+    expected = [frame for frame, _ in open_dataset("core50", CORE50_SAMPLE).iter_frames()]
+    assert len(expected) == 90
+    assert [(f.video_id, f.index) for f in captured] == [(f.video_id, f.index) for f in expected]
+    for got, want in zip(captured, expected):
+        assert np.array_equal(got.color, want.color)
+        assert got.depth_mm is None     # this release of CORe50 has no depth
+
+
+def test_a_folder_with_depth_and_intrinsics_streams_with_its_stride(pipeline, tmp_path):
+    root = dataset_fixtures.write_folder(str(tmp_path / "folder"), frames=(0, 10, 20, 30))
+    with open(f"{root}/intrinsics.json", "w") as fh:
+        fh.write('{"fx": 50, "fy": 50, "cx": 24, "cy": 16, "width": 48, "height": 32}')
+    captured = stream_and_capture(pipeline, str(tmp_path / "folder.mcap"),
+                                  "--dataset", "folder", "--root", root, "--stride", "2", "--camera", "desk-cam")
+    expected = [frame for frame, _ in open_dataset("folder", root, stride=2).iter_frames()]
+    # two videos of four frames, every second one kept
+    assert len(expected) == 4 and len(captured) == 4
+    assert {f.camera_id for f in captured} == {"desk-cam"}
+    assert [(f.video_id, f.index) for f in captured] == [(f.video_id, f.index) for f in expected]
+    for got, want in zip(captured, expected):
+        assert np.array_equal(got.color, want.color)
+        assert got.depth_mm.dtype == np.uint16 and np.array_equal(got.depth_mm, want.depth_mm)
+        assert got.intrinsics == want.intrinsics and got.intrinsics.fx == 50
