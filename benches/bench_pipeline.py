@@ -163,7 +163,7 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
         while "recorder" not in dict(processes.exited()):
             time.sleep(0.2)
         stream_s = time.monotonic() - started
-        # settle: the grapher keeps sampling on the final graph until --settle-triplets were drawn
+        # settle: the grapher sends one fresh batch on the final graph, the trainer trains a new Gamma on it
         settle_start, last, status = time.monotonic(), None, {}
         while time.monotonic() - settle_start < args.settle_timeout:
             status = {svc: st for (svc, _), st in service_status(session, keys, 2.0).items()}

@@ -251,7 +251,9 @@ class TripletBatch:
 
     ``anchor``, ``positive``, ``negative`` are (m, 2) int64 arrays of rows
     [index into sequence_ids, offset of the mask within that sequence];
-    ``confidence`` is (m,) float32 in [0, 1].
+    ``confidence`` is (m,) float32 in [0, 1]. ``fresh``: train a new Gamma on
+    this batch alone, as rws eval does (the settled graph's batch), instead
+    of continuing the current one; an optional field, absent means False.
     """
 
     batch_id: str
@@ -262,6 +264,7 @@ class TripletBatch:
     positive: np.ndarray
     negative: np.ndarray
     confidence: np.ndarray
+    fresh: bool = False
 
     def __len__(self) -> int:
         return len(self.anchor)
@@ -272,7 +275,7 @@ def encode_triplets(batch: TripletBatch) -> bytes:
         "batch_id": batch.batch_id, "seed": int(batch.seed), "graph_sequences": int(batch.graph_sequences),
         "sequence_ids": list(batch.sequence_ids),
         **{k: pack_array(np.asarray(getattr(batch, k), dtype=np.int64)) for k in ("anchor", "positive", "negative")},
-        "confidence": pack_array(np.asarray(batch.confidence, dtype=np.float32))})
+        "confidence": pack_array(np.asarray(batch.confidence, dtype=np.float32)), "fresh": bool(batch.fresh)})
 
 
 def decode_triplets(payload: bytes) -> TripletBatch:
@@ -294,9 +297,12 @@ def decode_triplets(payload: bytes) -> TripletBatch:
         raise MessageError(f"{TRIPLETS_SCHEMA}: anchor, positive, negative and confidence differ in length")
     if len(confidence) and (confidence.min() < 0 or confidence.max() > 1):
         raise MessageError(f"{TRIPLETS_SCHEMA}.confidence: values must lie in [0, 1]")
+    fresh = m.get("fresh", False)
+    if not isinstance(fresh, bool):
+        raise MessageError(f"{TRIPLETS_SCHEMA}.fresh: expected a boolean, got {type(fresh).__name__}")
     return TripletBatch(require(m, "batch_id", str, TRIPLETS_SCHEMA), require(m, "seed", int, TRIPLETS_SCHEMA),
                         require(m, "graph_sequences", int, TRIPLETS_SCHEMA), ids, parts["anchor"],
-                        parts["positive"], parts["negative"], np.array(confidence))
+                        parts["positive"], parts["negative"], np.array(confidence), fresh)
 
 
 # ------------------------------------------------------------------ projection-model versions

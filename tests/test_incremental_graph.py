@@ -1,11 +1,13 @@
 """The live grapher's incremental graph, tracker and trainer logic, without any Zenoh."""
+import dataclasses
+
 import numpy as np
 import pytest
 
 from common.journal import Journal, JournalRecord
 from common.streams import FrameGaps, SourceGaps
 from common.types import Segment
-from common.wire import FeatureBatch, TripletBatch
+from common.wire import FeatureBatch, TripletBatch, decode_triplets, encode_triplets
 from services.grapher.builder import GraphParams, build_graph
 from services.grapher.graph import cluster_histograms, shared_cluster_counts, viewpoint_distance
 from services.grapher.incremental import IncrementalGraph
@@ -13,7 +15,8 @@ from services.grapher.queries import parse_parameters, select_rows
 from services.recorder.pacing import Pacer, parse_rate
 from services.tracker.live import LiveTracker, LiveTrackParams
 from services.trainer.live import LiveTrainer, load_projection
-from services.trainer.projection import TrainParams, embed
+from services.grapher.sampling import Triplets
+from services.trainer.projection import TrainParams, embed, train_projection
 
 PARAMS = GraphParams(n_global_clusters=12, n_viewpoints=3)
 
@@ -197,6 +200,27 @@ def test_live_trainer_checkpoint_resumes_identically(tmp_path):
     assert all(np.allclose(va.state[k], vb.state[k]) for k in va.state)
     features = a.store.features
     assert np.allclose(embed(load_projection(va), features), embed(a.model, features), atol=1e-6)
+
+
+def test_a_fresh_batch_trains_exactly_what_rws_eval_trains():
+    params = TrainParams(epochs=2, hidden_dim=16, out_dim=4, batch_size=16, seed=3)
+    items = sequences(8)
+    trainer = LiveTrainer(params)
+    for sequence_id, _, _, features in items:
+        trainer.store.add(sequence_id, features)
+    ids = [s for s, *_ in items]
+    trainer.train(triplet_batch("early", ids, seed=1))          # continued training before the graph settled
+    settled = dataclasses.replace(triplet_batch("settled", ids, seed=2), fresh=True)
+    version = trainer.train(settled)
+    assert version.version == 2 and version.trained_batches == 2
+    # offline: a new Gamma from the same features, trained on the same mask triplets with the same seed
+    features = trainer.store.features
+    rows = [trainer.store.rows(ids, getattr(settled, k)) for k in ("anchor", "positive", "negative")]
+    offline, _ = train_projection(features, Triplets(*rows, settled.confidence), params)
+    assert np.allclose(embed(load_projection(version), features), embed(offline, features), atol=1e-6)
+    # and the wire carries the flag
+    assert decode_triplets(encode_triplets(settled)).fresh and not decode_triplets(encode_triplets(
+        triplet_batch("plain", ids))).fresh
 
 
 def test_live_trainer_waits_for_unknown_sequences():

@@ -2,12 +2,13 @@
 
 The graph itself is services.grapher.incremental. This module decides when
 things happen: triplets are sampled every ``--sample-every`` new sequences
-or ``--sample-every-s`` seconds, and once no sequence came for ``--quiet-s``
-batches keep coming on the unchanged graph until ``--settle-triplets`` were
-drawn on it,
-so training converges on the final graph (the global clusters are refitted
-on all masks first); labels are refreshed when a new
-model version or new sequences arrived, at most every ``--refresh-min-s``.
+or ``--sample-every-s`` seconds; the trainer continues Gamma on each. Once
+no sequence came for ``--quiet-s``, the global clusters are refitted on all
+masks and one ``fresh`` batch of ``--settle-triplets`` is drawn on the
+settled graph with the base seed: the trainer trains a new Gamma on it
+alone, as rws eval does, so the settled labels are the offline method's on
+the live graph. Labels are refreshed when a new model version or new
+sequences arrived, at most every ``--refresh-min-s``.
 
 Persistence: every accepted sequence is appended to a journal before the
 next one is handled, the whole state is snapshotted every
@@ -64,13 +65,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample-every-s", type=float, default=5.0,
                    help="or after this many seconds if any sequence came (default 5)")
     p.add_argument("--settle-triplets", type=int, default=20000,
-                   help="triplets drawn on an unchanged graph before sampling stops (default 20000, "
-                        "rws eval's number of triplets per training run)")
+                   help="triplets of the fresh batch on the settled graph (default 20000, rws eval's number "
+                        "of triplets per training run; 0: none)")
     p.add_argument("--quiet-s", type=float, default=10.0,
-                   help="seconds without a new sequence after which the stream counts as quiet and batches "
-                        "settle on the unchanged graph (default 10)")
-    p.add_argument("--settle-every-s", type=float, default=1.0,
-                   help="seconds between batches on an unchanged graph (default 1)")
+                   help="seconds without a new sequence after which the stream counts as quiet and the graph "
+                        "as settled (default 10)")
     p.add_argument("--refresh-min-s", type=float, default=3.0, help="seconds between label refreshes (default 3)")
     p.add_argument("--kmeans-n-init", type=int, default=10, help="k-means restarts for labels (default 10, as offline)")
     p.add_argument("--snapshot-every-s", type=float, default=30.0, help="seconds between snapshots (default 30)")
@@ -190,26 +189,26 @@ class GrapherWiring:
                                           or now - self.last_sample >= a.sample_every_s):
                 self.sample()
             elif (not self.new_since_sample and self.triplets_on_graph < a.settle_triplets
-                  and now - self.last_sequence >= a.quiet_s and now - self.last_sample >= a.settle_every_s):
+                  and now - self.last_sequence >= a.quiet_s):
                 if self.graph.masks_since_fit:
-                    # the stream went quiet: refit on every mask, so the graph the walks settle on
-                    # has the offline W+ of these masks
+                    # the stream went quiet: refit on every mask, so the settled graph has the offline W+
                     with self.service.timed("refit on quiet"):
                         self.graph.refit()
-                self.sample()
+                self.sample(a.settle_triplets, fresh=True)
         if self.labels_dirty and now - self.last_refresh >= a.refresh_min_s and self.graph.n_masks >= a.categories:
             self.refresh_labels()
         if self.dirty and now - self.last_snapshot >= a.snapshot_every_s:
             self.snapshot()
         self._update_info()
 
-    def sample(self) -> None:
+    def sample(self, n_triplets: int | None = None, fresh: bool = False) -> None:
+        """Publish a batch (default ``--triplets-per-batch``); a fresh one is drawn with the base seed, as offline."""
         with self.service.timed("sample triplets"):
-            self._sample()
+            self._sample(n_triplets or self.args.triplets_per_batch, fresh)
 
-    def _sample(self) -> None:
-        seed = self.args.seed + self.batches
-        _, masks = self.graph.sample_triplets(self.args.triplets_per_batch, seed)
+    def _sample(self, n_triplets: int, fresh: bool) -> None:
+        seed = self.args.seed if fresh else self.args.seed + self.batches
+        _, masks = self.graph.sample_triplets(n_triplets, seed)
         parts = [self.graph.mask_offsets(getattr(masks, k)) for k in ("anchor", "positive", "negative")]
         used = np.unique(np.concatenate([p[:, 0] for p in parts]))
         compact = np.full(self.graph.n_sequences, -1, dtype=np.int64)
@@ -218,7 +217,7 @@ class GrapherWiring:
             p[:, 0] = compact[p[:, 0]]
         batch = TripletBatch(f"{self.boot}-{self.batches}", seed, self.graph.n_sequences,
                              [self.graph.sequence_ids[u] for u in used], *parts,
-                             masks.confidence.astype(np.float32))
+                             masks.confidence.astype(np.float32), fresh)
         self.service.publisher("triplets", self.keys.triplets, reliable=True, cache=TRIPLETS_CACHE).put(
             encode_triplets(batch))
         self.batches += 1

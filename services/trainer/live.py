@@ -6,6 +6,10 @@ masks as sequence id + offset), builds Gamma with the offline
 and continues training it with the offline ``train_steps`` and one
 persistent SGD optimiser, batch after batch. Each batch's shuffling is
 seeded with the base seed plus the batch number, so a run is reproducible.
+A ``fresh`` batch (the grapher's batch on the settled graph) instead starts
+a new Gamma from the features held and trains it on that batch alone with
+the base seed: exactly rws eval's ``train_projection``, so the settled live
+model is the offline recipe applied to the live graph.
 A checkpoint holds the model, the optimiser and the ids of the batches
 already trained (so a replay after a restart is not trained twice).
 """
@@ -131,9 +135,11 @@ class LiveTrainer:
                              f"e.g. {missing[0]!r}")
         rows = [self.store.rows(batch.sequence_ids, getattr(batch, k)) for k in ("anchor", "positive", "negative")]
         features = self.store.features
+        if batch.fresh:
+            self.model, self.optimizer = None, None
         if self.model is None:
             self.model = new_projection(features, self.params)
-        params = replace(self.params, seed=self.params.seed + self.trained_batches)
+        params = self.params if batch.fresh else replace(self.params, seed=self.params.seed + self.trained_batches)
         self.optimizer, history = train_steps(self.model, features, Triplets(*rows, batch.confidence), params,
                                               self.optimizer)
         self.trained_batches += 1
