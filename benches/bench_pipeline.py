@@ -163,17 +163,17 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
         while "recorder" not in dict(processes.exited()):
             time.sleep(0.2)
         stream_s = time.monotonic() - started
-        # settle: the grapher sends one fresh batch on the final graph, the trainer trains a new Gamma on it
-        settle_start, last, status = time.monotonic(), None, {}
-        while time.monotonic() - settle_start < args.settle_timeout:
+        # settle: the grapher sends one fresh batch on the final graph, the trainer trains a new Gamma on it,
+        # and the grapher publishes labels from that Gamma
+        settle_start, status, settled = time.monotonic(), {}, False
+        while not settled and time.monotonic() - settle_start < args.settle_timeout:
             status = {svc: st for (svc, _), st in service_status(session, keys, 2.0).items()}
             g, t = status["grapher"]["info"], status["trainer"]["info"]
-            state = (g["triplet_batches"], t["trained_batches"], g["labels_model_version"])
-            if (state == last and t["pending_batches"] == 0 and g["labels_model_version"] == t["model_version"]
-                    and t["model_version"] > 0):
-                break
-            last = state
-            time.sleep(6.0)
+            if (g["settled"] and g["triplet_batches"] == t["trained_batches"] and t["pending_batches"] == 0
+                    and g["labels_model_version"] == t["model_version"] > 0):
+                settled = True
+            else:
+                time.sleep(3.0)
         settled_s = time.monotonic() - settle_start
         table = get_labels(session, labels_selector(keys, masks=True), 10.0)
         status = {svc: st for (svc, _), st in service_status(session, keys, 2.0).items()}
@@ -181,7 +181,7 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
     finally:
         processes.stop_all()
     return {"tracks": tracks, "sequences": sequences, "status": status, "table": table, "stream_s": stream_s,
-            "settle_s": settled_s, "n_frames": n_frames}
+            "settle_s": settled_s, "settled": settled, "n_frames": n_frames}
 
 
 def sustained_fps(tracks, skip_fraction: float = 0.1) -> tuple[float, float]:
@@ -269,9 +269,14 @@ def main() -> int:
         print(f"\npipeline (seed {seed}): {len(result['tracks'])} of {result['n_frames']} frames tracked in "
               f"{result['stream_s']:.1f} s; sustained {steady:.2f} frames/s after warm-up ({whole:.2f} over the whole "
               f"stream) = {100 * ratio:.0f}% of the slowest stage alone ({slowest}, {alone['fps'][slowest]:.2f} frames/s)")
-        print(f"settled (training on the final graph done) {result['settle_s']:.0f} s after the stream")
+        if result["settled"]:
+            print(f"settled (training on the final graph done) {result['settle_s']:.0f} s after the stream")
+        else:
+            print(f"NOT settled within --settle-timeout {args.settle_timeout:.0f} s: the live labels below are "
+                  "not from the final model")
         run = {"seed": seed, "sustained_fps": steady, "whole_stream_fps": whole, "ratio_to_slowest": ratio,
-               "stream_s": result["stream_s"], "settle_s": result["settle_s"], "losses": losses(result)}
+               "stream_s": result["stream_s"], "settle_s": result["settle_s"],
+               "settled": result["settled"], "losses": losses(result)}
         if number == 0:
             run["latency"] = latency_breakdown([trace for *_, trace in result["tracks"]][len(result["tracks"]) // 10:])
             print("\nper-frame latency after warm-up (ms):")

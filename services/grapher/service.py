@@ -100,7 +100,7 @@ class GrapherWiring:
         self.projection = None
         self._load_model()
         self.new_since_sample = 0
-        self.triplets_on_graph = int(extra.get("triplets_on_graph", 0))
+        self.settled = bool(extra.get("settled", False))   # a fresh batch was drawn on the graph as it stands
         self.last_sample = self.last_refresh = self.last_snapshot = self.last_sequence = time.monotonic()
         self.dirty = self.labels_dirty = False
         self.published: tuple[LabelTable, bytes] | None = None
@@ -149,7 +149,7 @@ class GrapherWiring:
             self.journal.append(JournalRecord("sequences", source, sn, payload))
         self.new_since_sample += 1
         self.last_sequence = time.monotonic()
-        self.triplets_on_graph = 0
+        self.settled = False
         self.dirty = self.labels_dirty = True
         return 1
 
@@ -188,8 +188,7 @@ class GrapherWiring:
             if self.new_since_sample and (self.new_since_sample >= a.sample_every
                                           or now - self.last_sample >= a.sample_every_s):
                 self.sample()
-            elif (not self.new_since_sample and self.triplets_on_graph < a.settle_triplets
-                  and now - self.last_sequence >= a.quiet_s):
+            elif not self.new_since_sample and not self.settled and now - self.last_sequence >= a.quiet_s:
                 if self.graph.masks_since_fit:
                     # the stream went quiet: refit on every mask, so the settled graph has the offline W+
                     with self.service.timed("refit on quiet"):
@@ -222,7 +221,7 @@ class GrapherWiring:
             encode_triplets(batch))
         self.batches += 1
         self.new_since_sample = 0
-        self.triplets_on_graph += len(batch)
+        self.settled = self.settled or fresh
         self.last_sample = time.monotonic()
         self.dirty = True
 
@@ -262,7 +261,7 @@ class GrapherWiring:
         table = self.published[0] if self.published is not None else None
         self.graph.save(self.state_path, {
             "gaps": self.gaps.state(), "extractor": self.extractor, "batches": self.batches,
-            "triplets_on_graph": self.triplets_on_graph,
+            "settled": self.settled,
             "refreshed_at": table.refreshed_at if table else None,
             "labels_model_version": table.model_version if table else 0})
         self.journal.clear()
@@ -274,7 +273,8 @@ class GrapherWiring:
         self.service.info.update({
             "sequences": self.graph.n_sequences, "masks": self.graph.n_masks, "refits": self.graph.refits,
             "sequences_never_received": self.gaps.open_holes,
-            "triplet_batches": self.batches, "model_version": self.model.version if self.model else 0,
+            "triplet_batches": self.batches, "settled": self.settled,
+            "model_version": self.model.version if self.model else 0,
             "labelled_sequences": len(table) if table else 0,
             "labels_model_version": table.model_version if table else None,
             "labels_refreshed_at": table.refreshed_at if table else None})
