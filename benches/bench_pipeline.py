@@ -42,19 +42,9 @@ from common.live_eval import live_scores, mask_categories
 from common.recording import RecordingWriter, iter_recording, read_info
 from common.wire import decode_sequence, decode_tracks, read_trace
 from common.zenoh_session import client_arguments, open_client
+from services.recorder.synth import default_recording
 
-DEFAULT_RECORDING = os.path.expanduser("~/.cache/rws/tabletop-default.mcap")
 STAGES = ("recorder", "segmenter", "featurizer", "tracker")
-
-
-def default_recording() -> str:
-    if not os.path.exists(DEFAULT_RECORDING):
-        from services.recorder.synth import generate, preset_config
-        print(f"generating {DEFAULT_RECORDING} (1200 frames) ...", flush=True)
-        os.makedirs(os.path.dirname(DEFAULT_RECORDING), exist_ok=True)
-        generate(preset_config("tabletop", seed=0), DEFAULT_RECORDING + ".tmp")
-        os.replace(DEFAULT_RECORDING + ".tmp", DEFAULT_RECORDING)
-    return DEFAULT_RECORDING
 
 
 def first_frames(source: str, n: int, out: str) -> str:
@@ -251,7 +241,7 @@ def main() -> int:
     args = parser.parse_args()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(1))   # unwind, so the child processes are stopped
     folder = tempfile.mkdtemp(prefix="rws-bench-")
-    source = args.recording or default_recording()
+    source = args.recording or default_recording("tabletop")
     recording = first_frames(source, args.frames, os.path.join(folder, "frames.mcap"))
     print(f"{args.frames} frames of {source} -> {recording}; extractor {args.extractor}, "
           f"featurizer threads {args.featurizer_threads}, {os.cpu_count()} CPUs", flush=True)

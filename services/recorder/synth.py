@@ -433,3 +433,18 @@ def generate(config: SynthConfig, out_path: str | os.PathLike, progress: bool = 
                                  unit="frame", desc=f"synth {config.preset}"):
             writer.write(frame, truth)
     return info
+
+
+def default_recording(preset: str, cache_dir: str | os.PathLike = "~/.cache/rws") -> str:
+    """Path of the default ``preset`` recording (seed 0) in ``cache_dir``, rendered there on first use.
+
+    The benchmarks share it, so each preset is rendered once per machine.
+    """
+    path = os.path.join(os.path.expanduser(cache_dir), f"{preset}-default.mcap")
+    if not os.path.exists(path):
+        config = preset_config(preset, seed=0)
+        print(f"generating {path} ({config.n_frames} frames) ...", flush=True)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        generate(config, path + ".tmp")
+        os.replace(path + ".tmp", path)   # never leave a half-written recording under the final name
+    return path
