@@ -34,3 +34,15 @@ def test_manifest_names_services_roles_and_keys_that_exist():
             assert key in known, key
     for env in os.listdir(os.path.join(DEPLOY, "systemd", "env")):
         assert env.removesuffix(".env") in SERVICE_MODULES
+
+
+def test_readme_key_table_lists_every_key_the_code_builds():
+    with open(os.path.join(DEPLOY, "..", "README.md")) as f:
+        readme = f.read()
+    cells = re.findall(r"^\|[^|]+\| (`[^|]+`) \|", readme, flags=re.M)   # the table's key expression column
+    documented = {k.strip("`") for cell in cells for k in cell.split(", ")}
+    keys = Keys("rws")
+    built = {re.sub(r"/\*(/|$)", r"/<camera>\1", k) for k in (
+        keys.frame(), keys.video_end(), keys.ground_truth(), keys.segments(), keys.features(), keys.tracks(),
+        keys.sequences(), keys.triplets, keys.model, keys.label_events, keys.labels(), keys.labels("*"))}
+    assert built <= documented, built - documented
