@@ -142,7 +142,8 @@ def main() -> int:
         feeder.join()
         info = [st for (svc, _), st in service_status(session, keys, 3.0).items() if svc == "grapher"][0]
         busy = {k: v for k, v in info["busy"].items() if not k.startswith("every")}
-        print(f"grapher now holds {info['info']['sequences']} sequences; busy: {busy}")
+        print(f"grapher now holds {info['info']['sequences']} sequences; busy: {busy}; "
+              f"received {info.get('received')}, rejected {info.get('rejected')}, dropped {info.get('dropped')}")
         session.close()
     finally:
         processes.stop_all(timeout=120.0)   # the grapher snapshots its (large) state on the way out

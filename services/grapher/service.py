@@ -188,7 +188,8 @@ class GrapherWiring:
             if self.new_since_sample and (self.new_since_sample >= a.sample_every
                                           or now - self.last_sample >= a.sample_every_s):
                 self.sample()
-            elif not self.new_since_sample and not self.settled and now - self.last_sequence >= a.quiet_s:
+            elif (a.settle_triplets > 0 and not self.new_since_sample and not self.settled
+                  and now - self.last_sequence >= a.quiet_s):
                 if self.graph.masks_since_fit:
                     # the stream went quiet: refit on every mask, so the settled graph has the offline W+
                     with self.service.timed("refit on quiet"):
