@@ -104,7 +104,8 @@ def add_labels_parser(sub) -> None:
 
 def labels_selector(keys: Keys, camera: str | None = None, **filters) -> str:
     """The selector of a labels get: the camera in the key, other filters as parameters."""
-    params = ";".join(f"{k}={'true' if v is True else v}" for k, v in filters.items() if v not in (None, False))
+    # `is`, not `in (None, False)`: category 0 == False, and it is a filter like any other
+    params = ";".join(f"{k}={'true' if v is True else v}" for k, v in filters.items() if v is not None and v is not False)
     return keys.labels(camera) + (f"?{params}" if params else "")
 
 

@@ -145,3 +145,11 @@ def test_keys_table():
         keys.frame("cam/0")
     with pytest.raises(ValueError):
         Keys("bad*ns")
+
+
+def test_labels_selector_keeps_category_zero_and_drops_unset_filters():
+    from common.live_cli import labels_selector
+    keys = Keys("rws")
+    assert labels_selector(keys, "cam0", category=0) == "rws/labels/cam0?category=0"
+    assert labels_selector(keys, masks=True, video=None, category=False) == "rws/labels?masks=true"
+    assert labels_selector(keys) == "rws/labels"
