@@ -50,6 +50,7 @@ def cmd_synth(args) -> int:
 
 
 def add_eval_parser(sub) -> None:
+    from services.tracker.tracking import MIN_TRACK_LENGTH
     p = sub.add_parser("eval", help="run the paper's experiment on a recording and write its tables",
                        description="Segment, track and featurize a recording, then compare features + k-means, "
                                    "tracking, transitive invariance and our random-walk variants (Table I) "
@@ -66,6 +67,9 @@ def add_eval_parser(sub) -> None:
                    help="segmentation: given (ground-truth masks), auto (our depth segmenter) or both")
     p.add_argument("--seeds", type=_positive_int, default=3, help="number of seeds (0..N-1) to average over")
     p.add_argument("--k", type=_positive_int, help="number of categories K (default: the true number)")
+    p.add_argument("--min-sequence-length", type=_positive_int, default=MIN_TRACK_LENGTH,
+                   help=f"tracks shorter than this many frames are dropped as segmentation flicker (default "
+                        f"{MIN_TRACK_LENGTH}); a data set's own per-object videos need only 2")
     p.add_argument("--json", help="write all numbers to this JSON file")
     p.add_argument("--report", help="write report.md and PNG pictures into this folder")
     p.add_argument("--extractor", choices=["efficientnet-lite0", "hog-color"], default="efficientnet-lite0",
@@ -102,7 +106,7 @@ def _eval_options(args):
         methods.n_triplets = args.triplets
     modes = ("given", "auto") if args.seg == "both" else (args.seg,)
     return EvalOptions(segmentations=modes, seeds=tuple(range(args.seeds)), n_categories=args.k,
-                       extractor=args.extractor, methods=methods,
+                       extractor=args.extractor, methods=methods, min_sequence_length=args.min_sequence_length,
                        cache_dir=None if args.no_cache else args.cache_dir, progress=not args.quiet)
 
 

@@ -33,7 +33,7 @@ from services.grapher.sampling import (Triplets, mask_triplets, random_walk_trip
                                        transitive_triplets)
 from services.segmenter.quality import assign_instances, combine_quality, segmentation_quality
 from services.segmenter.segment import SegmenterParams, segment_frame
-from services.tracker.tracking import IoUTracker
+from services.tracker.tracking import MIN_TRACK_LENGTH, IoUTracker
 from services.trainer.projection import TrainParams, embed, train_projection
 
 log = logging.getLogger(__name__)
@@ -128,7 +128,7 @@ class _Counter(dict):
 
 def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentation: str,
                   extractor: FeatureExtractor, segmenter_params: SegmenterParams | None = None,
-                  min_iou: float = 0.3, max_gap: int = 1, min_sequence_length: int = 2,
+                  min_iou: float = 0.3, max_gap: int = 1, min_sequence_length: int = MIN_TRACK_LENGTH,
                   crop_context: float = 0.1, track_by_instance: bool = False, progress: bool = False,
                   total_frames: int | None = None) -> MaskSet:
     """Segment, track and featurize a stream of (frame, ground truth) pairs.
@@ -138,8 +138,9 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     track_by_instance : with given segmentation, link masks by their ground-truth
         instance instead of box IoU; for data sets where a video is one tracked
         object (CORe50, RGB-D Object), so tracking is skipped as in the paper.
-    min_sequence_length : shorter sequences (a mask seen in a single frame is
-        usually clutter or a segmentation flicker) are dropped and counted.
+    min_sequence_length : shorter tracked sequences (a mask seen in a few frames
+        is usually clutter or a segmentation flicker) are dropped and counted;
+        with ``track_by_instance`` the data set's own sequences need only 2 frames.
     Frames that cannot be used (no depth for "auto", no ground truth for
     "given", no valid depth pixel) are skipped and counted in ``skipped``.
     """
@@ -165,14 +166,16 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
             batch, pending_crops[:] = pending_crops[:256], pending_crops[256:]
             features.append(extractor.extract(batch))
 
+    shortest = min(min_sequence_length, 2) if track_by_instance else min_sequence_length
+
     def close(video_id: str) -> None:
         state = states.pop(video_id)
         state.sequences.extend(state.tracker.finish())
         video = len(video_ids)
         video_ids.append(video_id)
         for sequence in state.sequences:
-            if len(sequence) < min_sequence_length:
-                skipped.add(f"sequences shorter than {min_sequence_length} frames")
+            if len(sequence) < shortest:
+                skipped.add(f"sequences shorter than {shortest} frames")
                 continue
             s = len(sequence_ids)
             sequence_ids.append(sequence.sequence_id)

@@ -18,6 +18,7 @@ from common.types import Frame, GroundTruth
 from services.featurizer.extractors import make_extractor
 from services.recorder.datasets import open_dataset
 from services.segmenter.segment import SegmenterParams
+from services.tracker.tracking import MIN_TRACK_LENGTH
 
 log = logging.getLogger(__name__)
 
@@ -63,7 +64,7 @@ class EvalOptions:
     extractor: str = "efficientnet-lite0"
     methods: MethodParams = field(default_factory=MethodParams)
     segmenter: SegmenterParams = field(default_factory=SegmenterParams)
-    min_sequence_length: int = 2
+    min_sequence_length: int = MIN_TRACK_LENGTH
     cache_dir: str | None = None
     progress: bool = True
 

@@ -86,7 +86,7 @@ def tiny_recording(tmp_path_factory):
 
 
 def test_given_segmentation_gives_one_sequence_per_turntable_video(tiny_recording):
-    masks = collect_masks(iter_recording(tiny_recording), "given", make_extractor("hog-color"))
+    masks = collect_masks(iter_recording(tiny_recording), "given", make_extractor("hog-color"), min_sequence_length=2)
     assert len(masks.video_ids) == 12 and len(masks.sequence_ids) == 12
     assert len(masks.features) == 60
     # every sequence holds one instance, and its category is that instance's
@@ -104,7 +104,7 @@ def test_short_sequences_are_skipped_and_counted(tiny_recording):
 
 def test_eval_cli_writes_json_report_and_uses_the_cache(tiny_recording, tmp_path):
     out = tmp_path / "r.json"
-    args = [tiny_recording, "--seg", "both", "--seeds", "1", "--triplets", "500", "--epochs", "1",
+    args = [tiny_recording, "--seg", "both", "--seeds", "1", "--triplets", "500", "--epochs", "1", "--min-sequence-length", "2",
             "--extractor", "hog-color", "--cache-dir", str(tmp_path / "cache"), "--json", str(out),
             "--report", str(tmp_path / "report"), "--quiet"]
     assert main(["eval", *args]) == 0
@@ -165,7 +165,7 @@ def test_eval_on_a_published_layout_in_both_modes(rendered_turntable, tmp_path, 
     assert n_frames == 32
     out = tmp_path / "results.json"
     assert main(["eval", root, "--dataset", layout, "--seg", "both", "--seeds", "1", "--triplets", "300",
-                 "--epochs", "1", "--extractor", "hog-color", "--no-cache", "--quiet", "--json", str(out)]) == 0
+                 "--epochs", "1", "--min-sequence-length", "2", "--extractor", "hog-color", "--no-cache", "--quiet", "--json", str(out)]) == 0
     results = json.loads(out.read_text())
     assert results["n_categories"] == n_categories and "modes_skipped" not in results
     given, auto = results["modes"]["given"], results["modes"]["auto"]

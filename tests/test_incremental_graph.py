@@ -130,7 +130,7 @@ def batch(video, index, boxes, dim=4, camera="cam0"):
 
 
 def test_live_tracker_closes_on_new_video_end_marker_and_idle():
-    tracker = LiveTracker(LiveTrackParams(idle_s=10.0, end_grace_s=1.0))
+    tracker = LiveTracker(LiveTrackParams(min_sequence_length=2, idle_s=10.0, end_grace_s=1.0))
     for i in range(3):
         ids, closed = tracker.update(batch("a", i, [(0, 0, 10, 10), (50, 50, 60, 60)]), now=i)
         assert closed == [] and ids == ["cam0/a/0", "cam0/a/1"]

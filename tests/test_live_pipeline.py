@@ -34,7 +34,7 @@ def pipeline(tmp_path):
 def start_services(p: Pipeline, *, settle_triplets=6000):
     p.start("segmenter")
     p.start("featurizer", "--extractor", "hog-color")
-    p.start("tracker", "--idle", "10")
+    p.start("tracker", "--idle", "10", "--min-sequence-length", "2")   # the test videos are 6-8 frames
     p.start("grapher", "--state-dir", p.state_dir("grapher"), "--categories", "3", "--global-clusters", "30",
             "--triplets-per-batch", "1000", "--sample-every", "4", "--sample-every-s", "2",
             "--settle-triplets", str(settle_triplets), "--quiet-s", "3", "--refresh-min-s", "1",
@@ -60,11 +60,16 @@ def test_recording_streamed_through_every_process_gives_labels_that_match_ground
     closed = pipeline.status()["tracker"]["info"]["sequences_closed"]
 
     def settled():
+        # the product's settled state: the fresh batch on the quiet graph trained, and its labels published
+        status = pipeline.status()
+        grapher, trainer = status["grapher"]["info"], status["trainer"]["info"]
+        if not (grapher["settled"] and grapher["triplet_batches"] == trainer["trained_batches"]
+                and trainer["pending_batches"] == 0 and grapher["labels_model_version"] == trainer["model_version"]):
+            return None
         table = labels(pipeline, masks=True)
-        trainer = pipeline.status()["trainer"]["info"]
         return table if (table is not None and len(table) == closed and table.model_version >= 3
-                         and trainer["model_version"] >= 3) else None
-    table = wait_until(settled, 240, "labels of every sequence from a trained model")
+                         and table.model_version == trainer["model_version"]) else None
+    table = wait_until(settled, 240, "labels of every sequence from the settled model")
     assert set(table.sequence_ids) == set(pipeline.sequences)
     categories = mask_categories(recording, [m.sequence for m in pipeline.sequences.values()])
     scores = live_scores(table, categories)

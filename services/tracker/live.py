@@ -32,7 +32,7 @@ import numpy as np
 
 from common.types import Sequence
 from common.wire import FeatureBatch
-from services.tracker.tracking import IoUTracker
+from services.tracker.tracking import MIN_TRACK_LENGTH, IoUTracker
 
 
 @dataclass
@@ -43,7 +43,7 @@ class LiveTrackParams:
 
     min_iou: float = 0.3
     max_gap: int = 1
-    min_sequence_length: int = 2
+    min_sequence_length: int = MIN_TRACK_LENGTH
     idle_s: float = 30.0
     end_grace_s: float = 5.0
 

@@ -15,6 +15,13 @@ from scipy.optimize import linear_sum_assignment
 
 from common.types import Segment, Sequence
 
+# Tracks shorter than this many frames are not kept as sequences. Segmentation flicker (a fragment
+# or a background strip seen for a few frames) makes most short tracks; on the default turntable
+# with automatic segmentation, dropping tracks under 8 frames took the weighted graph from 64.2%
+# to 81.5% ACC (tracks under 2, 4, 6, 8, 12 frames dropped: 64.2, 66.2, 76.8, 81.5, 82.4%) while
+# keeping 85% of the object masks. A viewpoint comparison (5 centroids) also needs several frames.
+MIN_TRACK_LENGTH = 8
+
 
 def box_iou(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
     """IoU of every pair of boxes.
