@@ -12,6 +12,7 @@ from common.evaluate import (MATCHING_METHODS, METHODS, MaskSet, MethodParams, N
 from common.recording import iter_recording
 from services.featurizer.extractors import make_extractor
 from services.recorder.synth import generate, preset_config
+from services.tracker.tracking import MIN_TRACK_LENGTH
 from services.trainer.projection import TrainParams
 
 FAST = MethodParams(n_triplets=600, train=TrainParams(epochs=1))
@@ -100,6 +101,15 @@ def test_short_sequences_are_skipped_and_counted(tiny_recording):
     # no five-frame video reaches six frames, so nothing is usable, and the error says why
     with pytest.raises(NoMasksError, match="'sequences shorter than 6 frames': 12"):
         collect_masks(iter_recording(tiny_recording), "given", make_extractor("hog-color"), min_sequence_length=6)
+
+
+def test_default_minimum_track_drops_short_tracks_but_keeps_a_data_sets_own_videos(tiny_recording):
+    # five-frame videos: shorter than MIN_TRACK_LENGTH as IoU tracks, long enough as per-object videos
+    assert MIN_TRACK_LENGTH > 5
+    with pytest.raises(NoMasksError, match=f"shorter than {MIN_TRACK_LENGTH} frames"):
+        collect_masks(iter_recording(tiny_recording), "given", make_extractor("hog-color"))
+    masks = collect_masks(iter_recording(tiny_recording), "given", make_extractor("hog-color"), track_by_instance=True)
+    assert len(masks.sequence_ids) == 12 and len(masks.features) == 60
 
 
 def test_eval_cli_writes_json_report_and_uses_the_cache(tiny_recording, tmp_path):
