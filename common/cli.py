@@ -80,7 +80,7 @@ def add_eval_parser(sub) -> None:
     p.add_argument("--horizon", type=_positive_int, help="random-walk horizon H (default 3)")
     p.add_argument("--global-clusters", type=_positive_int, help="global k-means clusters for W+ (default 500)")
     p.add_argument("--triplets", type=_positive_int, help="triplets per training run (default 20000)")
-    p.add_argument("--epochs", type=_positive_int, help="training epochs (default 5)")
+    p.add_argument("--epochs", type=_positive_int, help="training epochs (default 10)")
     p.add_argument("--alpha", type=float, help="triplet margin alpha (default 2.0, in units of the standardised features)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
