@@ -186,7 +186,7 @@ def triplet_batch(batch_id, ids, n=64, seed=0):
 def test_live_trainer_checkpoint_resumes_identically(tmp_path):
     params = TrainParams(epochs=1, hidden_dim=16, out_dim=4, batch_size=16)
     items = sequences(8)
-    a, b = LiveTrainer(params), LiveTrainer(params)
+    a, b = LiveTrainer(params, epochs_per_batch=2), LiveTrainer(params)
     for trainer in (a, b):
         for sequence_id, _, _, features in items:
             trainer.store.add(sequence_id, features)
@@ -194,7 +194,7 @@ def test_live_trainer_checkpoint_resumes_identically(tmp_path):
     a.train(triplet_batch("x", ids))
     a.save(str(tmp_path / "ck.pt"))
     b.load(str(tmp_path / "ck.pt"))
-    assert b.already_trained("x") and b.version == 1
+    assert b.already_trained("x") and b.version == 1 and b.epochs_per_batch == 2
     va, vb = a.train(triplet_batch("y", ids, seed=1)), b.train(triplet_batch("y", ids, seed=1))
     assert va.version == vb.version == 2
     assert all(np.allclose(va.state[k], vb.state[k]) for k in va.state)
@@ -221,6 +221,25 @@ def test_a_fresh_batch_trains_exactly_what_rws_eval_trains():
     # and the wire carries the flag
     assert decode_triplets(encode_triplets(settled)).fresh and not decode_triplets(encode_triplets(
         triplet_batch("plain", ids))).fresh
+
+
+def test_continued_batches_take_epochs_per_batch_and_a_fresh_one_the_full_epochs():
+    params = TrainParams(epochs=3, hidden_dim=16, out_dim=4, batch_size=16, seed=5)
+    items = sequences(8)
+    trainer = LiveTrainer(params, epochs_per_batch=1)
+    for sequence_id, _, _, features in items:
+        trainer.store.add(sequence_id, features)
+    ids = [s for s, *_ in items]
+    early = triplet_batch("early", ids, seed=1)
+    version = trainer.train(early)
+    features = trainer.store.features
+    rows = [trainer.store.rows(ids, getattr(early, k)) for k in ("anchor", "positive", "negative")]
+    one_pass, history = train_projection(features, Triplets(*rows, early.confidence),
+                                         dataclasses.replace(params, epochs=1))
+    assert len(history) == 1
+    assert np.allclose(embed(load_projection(version), features), embed(one_pass, features), atol=1e-6)
+    with pytest.raises(ValueError, match="epochs_per_batch"):
+        LiveTrainer(params, epochs_per_batch=0)
 
 
 def test_live_trainer_waits_for_unknown_sequences():

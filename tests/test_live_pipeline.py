@@ -39,7 +39,7 @@ def start_services(p: Pipeline, *, settle_triplets=6000):
             "--triplets-per-batch", "1000", "--sample-every", "4", "--sample-every-s", "2",
             "--settle-triplets", str(settle_triplets), "--quiet-s", "3", "--refresh-min-s", "1",
             "--snapshot-every-s", "3")
-    p.start("trainer", "--state-dir", p.state_dir("trainer"), "--epochs-per-batch", "2")
+    p.start("trainer", "--state-dir", p.state_dir("trainer"), "--epochs", "2", "--epochs-per-batch", "2")
     p.wait_alive(*SERVICES)
 
 
@@ -109,7 +109,7 @@ def test_grapher_then_trainer_killed_mid_stream_lose_nothing_and_resume(pipeline
     batches_at_kill = info("grapher")["triplet_batches"]
     wait_until(lambda: info("grapher")["triplet_batches"] >= batches_at_kill + 1, 240,
                "a triplet batch sampled while the trainer is down")
-    pipeline.start("trainer", "--state-dir", pipeline.state_dir("trainer"), "--epochs-per-batch", "2")
+    pipeline.start("trainer", "--state-dir", pipeline.state_dir("trainer"), "--epochs", "2", "--epochs-per-batch", "2")
     pipeline.wait_alive("trainer")
     wait_until(lambda: "recorder" in [n for n, _ in pipeline.processes.exited()], 240, "the stream to end")
 

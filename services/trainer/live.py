@@ -8,8 +8,12 @@ persistent SGD optimiser, batch after batch. Each batch's shuffling is
 seeded with the base seed plus the batch number, so a run is reproducible.
 A ``fresh`` batch (the grapher's batch on the settled graph) instead starts
 a new Gamma from the features held and trains it on that batch alone with
-the base seed: exactly rws eval's ``train_projection``, so the settled live
-model is the offline recipe applied to the live graph.
+the base seed and all of ``params`` (epochs included): exactly rws eval's
+``train_projection``, so the settled live model is the offline recipe
+applied to the live graph. The small batches in between are trained
+``epochs_per_batch`` passes each (default 5, half of rws eval's 10: at 10
+the trainer took so much of a two-core machine that the pipeline's
+throughput fell from 80% to 67% of the featurizer alone).
 A checkpoint holds the model, the optimiser and the ids of the batches
 already trained (so a replay after a restart is not trained twice).
 """
@@ -29,6 +33,7 @@ from services.grapher.sampling import Triplets
 from services.trainer.projection import Projection, TrainParams, new_projection, train_steps
 
 CHECKPOINT_VERSION = 1
+CONTINUED_EPOCHS = 5
 # Batch ids remembered to refuse replays; a replay older than this many batches would be trained again.
 REMEMBERED_BATCHES = 10000
 
@@ -99,8 +104,11 @@ def load_projection(version: ModelVersion) -> Projection:
 class LiveTrainer:
     """Gamma, its optimiser and the feature store; :meth:`train` one batch at a time."""
 
-    def __init__(self, params: TrainParams = TrainParams()):
+    def __init__(self, params: TrainParams = TrainParams(), epochs_per_batch: int = CONTINUED_EPOCHS):
+        if epochs_per_batch < 1:
+            raise ValueError(f"epochs_per_batch must be at least 1, got {epochs_per_batch}")
         self.params = params
+        self.epochs_per_batch = epochs_per_batch
         self.store = FeatureStore()
         self.model: Projection | None = None
         self.optimizer: torch.optim.Optimizer | None = None
@@ -139,7 +147,8 @@ class LiveTrainer:
             self.model, self.optimizer = None, None
         if self.model is None:
             self.model = new_projection(features, self.params)
-        params = self.params if batch.fresh else replace(self.params, seed=self.params.seed + self.trained_batches)
+        params = self.params if batch.fresh else replace(self.params, seed=self.params.seed + self.trained_batches,
+                                                         epochs=self.epochs_per_batch)
         self.optimizer, history = train_steps(self.model, features, Triplets(*rows, batch.confidence), params,
                                               self.optimizer)
         self.trained_batches += 1
@@ -159,7 +168,8 @@ class LiveTrainer:
 
     def save(self, path: str, extra: dict | None = None) -> None:
         """Model, optimiser and bookkeeping to ``path`` (atomically); ``extra`` is kept alongside."""
-        blob = {"version": CHECKPOINT_VERSION, "params": asdict(self.params), "model_version": self.version,
+        blob = {"version": CHECKPOINT_VERSION, "params": asdict(self.params),
+                "epochs_per_batch": self.epochs_per_batch, "model_version": self.version,
                 "trained_batches": self.trained_batches, "trained_triplets": self.trained_triplets,
                 "last_loss": self.last_loss, "recent": list(self._recent), "extra": extra or {},
                 "dims": None if self.model is None else (self.model.first.in_features, self.model.first.out_features,
@@ -179,6 +189,7 @@ class LiveTrainer:
         if not isinstance(blob, dict) or blob.get("version") != CHECKPOINT_VERSION:
             raise ValueError(f"{path}: not a version-{CHECKPOINT_VERSION} trainer checkpoint")
         self.params = TrainParams(**blob["params"])
+        self.epochs_per_batch = blob.get("epochs_per_batch", self.params.epochs)
         self.version, self.trained_batches = blob["model_version"], blob["trained_batches"]
         self.trained_triplets, self.last_loss = blob["trained_triplets"], blob["last_loss"]
         self._recent = deque(blob["recent"], maxlen=REMEMBERED_BATCHES)

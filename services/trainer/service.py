@@ -26,7 +26,7 @@ from common.runtime import (MODEL_CACHE, SEQUENCES_CACHE, TRIPLETS_CACHE, Receiv
                             default_state_dir)
 from common.streams import SourceGaps
 from common.wire import TripletBatch, decode_sequence, decode_triplets, encode_model
-from services.trainer.live import LiveTrainer
+from services.trainer.live import CONTINUED_EPOCHS, LiveTrainer
 from services.trainer.projection import TrainParams
 
 log = logging.getLogger(__name__)
@@ -38,8 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_service_arguments(p)
     t = TrainParams()
     p.add_argument("--state-dir", default=default_state_dir("trainer"), help="checkpoint and feature journal")
-    p.add_argument("--epochs-per-batch", type=int, default=t.epochs,
-                   help=f"passes over each triplet batch (default {t.epochs}, rws eval's epochs)")
+    p.add_argument("--epochs", type=int, default=t.epochs,
+                   help=f"passes over a fresh batch, the one on the settled graph (default {t.epochs}, rws eval's)")
+    p.add_argument("--epochs-per-batch", type=int, default=CONTINUED_EPOCHS,
+                   help=f"passes over each batch that continues training (default {CONTINUED_EPOCHS})")
     p.add_argument("--alpha", type=float, default=t.alpha, help=f"triplet margin (default {t.alpha})")
     p.add_argument("--lr", type=float, default=t.lr, help=f"SGD learning rate (default {t.lr})")
     p.add_argument("--loss", choices=["soft", "standard"], default=t.loss, help="soft (the paper's) or standard")
@@ -55,7 +57,7 @@ class TrainerWiring:
         os.makedirs(args.state_dir, exist_ok=True)
         self.checkpoint_path = os.path.join(args.state_dir, "checkpoint.pt")
         self.trainer = LiveTrainer(TrainParams(loss=args.loss, alpha=args.alpha, lr=args.lr,
-                                               epochs=args.epochs_per_batch, seed=args.seed))
+                                               epochs=args.epochs, seed=args.seed), args.epochs_per_batch)
         extra: dict = {}
         if os.path.exists(self.checkpoint_path):
             extra = self.trainer.load(self.checkpoint_path)
