@@ -126,7 +126,7 @@ def main() -> None:
         print(f"wrote {n_frames} frames (crops of {crop_pixels:.0f} px on average) in {write_s:.0f} s", flush=True)
         out = os.path.join(folder, "eval.json")
         t0 = time.perf_counter()
-        subprocess.run([sys.executable, "-m", "common.cli", "eval", root, "--dataset", "rgbd-object",
+        subprocess.run([sys.executable, "-m", "rws.cli", "eval", root, "--dataset", "rgbd-object",
                         "--seg", args.seg, "--seeds", str(args.seeds), "--no-cache", "--quiet", "--json", out],
                        check=True)
         eval_s = time.perf_counter() - t0

@@ -28,9 +28,9 @@ import time
 
 import numpy as np
 
-from common.live_cli import SERVICE_MODULES, Processes, alive_services, service_status
+from rws.live import SERVICE_MODULES, Processes, alive_services, service_status
 from common.types import Segment, Sequence
-from common.wire import SequenceMessage, decode_labels, encode_sequence
+from common.wire import ClosedSequence, decode_labels, encode_sequence
 from common.zenoh_session import client_arguments, open_client
 from services.grapher.builder import GraphParams
 from services.grapher.incremental import IncrementalGraph
@@ -130,7 +130,7 @@ def main() -> int:
                 if stop.is_set():
                     return
                 segments = [Segment(video, i, (0, 0, 2, 2), np.ones((2, 2), bool)) for i in range(len(features))]
-                session.put(keys.sequences(camera), encode_sequence(SequenceMessage(
+                session.put(keys.sequences(camera), encode_sequence(ClosedSequence(
                     camera, Sequence(sequence_id, video, segments), features, "synthetic")))
                 time.sleep(0.02)
         feeder = threading.Thread(target=feed, daemon=True)

@@ -37,8 +37,8 @@ import time
 import numpy as np
 import torch
 
-from common.live_cli import SERVICE_MODULES, Processes, alive_services, get_labels, labels_selector, service_status
-from common.live_eval import live_scores, mask_categories
+from rws.live import SERVICE_MODULES, Processes, alive_services, get_labels, labels_selector, service_status
+from rws.live_eval import live_scores, mask_categories
 from common.recording import RecordingWriter, iter_recording, read_info
 from common.wire import decode_sequence, decode_tracks, read_trace
 from common.zenoh_session import client_arguments, open_client
@@ -212,7 +212,7 @@ def losses(result: dict) -> dict:
 
 
 def offline_scores(recording: str, extractor_name: str, seeds: list[int]) -> dict:
-    from common.evaluate import MethodParams, collect_masks, run_methods
+    from rws.evaluate import MethodParams, collect_masks, run_methods
     from services.featurizer.extractors import make_extractor
     torch.set_num_threads(2)
     masks = collect_masks(iter_recording(recording), "auto", make_extractor(extractor_name))

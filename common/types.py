@@ -1,4 +1,4 @@
-"""Data types shared by every stage: frames, ground truth, segments, sequences.
+"""Data types shared by every stage: frames, ground truth, segments, sequences, triplets.
 
 All images are numpy arrays in row-major (height, width[, channels]) order.
 Colour is RGB uint8, depth is uint16 millimetres with 0 meaning "no reading".
@@ -101,3 +101,31 @@ class Sequence:
 
     def __len__(self) -> int:
         return len(self.segments)
+
+
+@dataclass
+class ClosedSequence:
+    """A sequence the tracker closed, with its camera and the features of its masks (in mask order)."""
+
+    camera_id: str
+    sequence: Sequence
+    features: np.ndarray        # (len(sequence), d) float32, finite
+    extractor: str
+
+
+@dataclass
+class Triplets:
+    """Index triplets with a confidence each.
+
+    ``anchor``, ``positive``, ``negative`` are int arrays of equal length
+    (sequence indices or mask indices, as the producer documents);
+    ``confidence`` is float in [0, 1].
+    """
+
+    anchor: np.ndarray
+    positive: np.ndarray
+    negative: np.ndarray
+    confidence: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.anchor)

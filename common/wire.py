@@ -16,7 +16,7 @@ import numpy as np
 
 from common.codec import MessageError, decode, encode, pack_array, require, unpack_array
 from common.messages import decode_frame
-from common.types import Frame, Segment, Sequence
+from common.types import ClosedSequence, Frame, Segment, Sequence
 
 VIDEO_END_SCHEMA = "rws.video_end"
 SEGMENTS_SCHEMA = "rws.segments"
@@ -210,17 +210,7 @@ def decode_tracks(payload: bytes) -> TrackUpdate:
 
 # ------------------------------------------------------------------ closed sequences
 
-@dataclass
-class SequenceMessage:
-    """A closed sequence: its masks (in frame order) and their features."""
-
-    camera_id: str
-    sequence: Sequence
-    features: np.ndarray        # (len(sequence), d) float32, finite
-    extractor: str
-
-
-def encode_sequence(message: SequenceMessage) -> bytes:
+def encode_sequence(message: ClosedSequence) -> bytes:
     s = message.sequence
     return encode(SEQUENCE_SCHEMA, {
         "camera_id": message.camera_id, "sequence_id": s.sequence_id, "video_id": s.video_id,
@@ -229,7 +219,7 @@ def encode_sequence(message: SequenceMessage) -> bytes:
         "features": pack_array(np.asarray(message.features, dtype=np.float32))})
 
 
-def decode_sequence(payload: bytes) -> SequenceMessage:
+def decode_sequence(payload: bytes) -> ClosedSequence:
     m = decode(payload, SEQUENCE_SCHEMA)
     camera_id = require(m, "camera_id", str, SEQUENCE_SCHEMA)
     sequence_id = require(m, "sequence_id", str, SEQUENCE_SCHEMA)
@@ -239,7 +229,7 @@ def decode_sequence(payload: bytes) -> SequenceMessage:
     if len(frames) == 0:
         raise MessageError(f"{SEQUENCE_SCHEMA}: sequence {sequence_id!r} has no masks")
     segments = _unpack_segments(m, video_id, frames, SEQUENCE_SCHEMA)
-    return SequenceMessage(camera_id, Sequence(sequence_id, video_id, segments),
+    return ClosedSequence(camera_id, Sequence(sequence_id, video_id, segments),
                            _features(m, len(segments), SEQUENCE_SCHEMA), require(m, "extractor", str, SEQUENCE_SCHEMA))
 
 

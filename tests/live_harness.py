@@ -12,8 +12,8 @@ import socket
 import time
 import uuid
 
-from common.live_cli import SERVICE_MODULES, Processes, alive_services, service_status
-from common.wire import SequenceMessage, decode_sequence
+from rws.live import SERVICE_MODULES, Processes, alive_services, service_status
+from common.wire import ClosedSequence, decode_sequence
 from common.zenoh_session import client_arguments, open_client
 
 STARTUP_S = 240.0     # importing torch and open3d on two busy cores can take long
@@ -49,7 +49,7 @@ class Pipeline:
         self.processes.start("router", SERVICE_MODULES["router"],
                              ["--listen", self.endpoint, "--no-multicast-scouting", "--namespace", self.namespace])
         self.session, self.keys = open_client(self.endpoint, self.namespace, STARTUP_S)
-        self.sequences: dict[str, SequenceMessage] = {}
+        self.sequences: dict[str, ClosedSequence] = {}
         self._subscriber = None
 
     def start(self, name: str, *arguments: str, service: str | None = None) -> None:

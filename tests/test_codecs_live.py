@@ -7,7 +7,7 @@ from common.codec import MessageError, pack_array
 from common.keys import Keys
 from common.messages import encode_frame
 from common.types import Frame, Intrinsics, Segment, Sequence
-from common.wire import (FeatureBatch, LabelTable, ModelVersion, SequenceMessage, TrackUpdate, TripletBatch, VideoEnd,
+from common.wire import (FeatureBatch, LabelTable, ModelVersion, ClosedSequence, TrackUpdate, TripletBatch, VideoEnd,
                          append_trace, decode_features, decode_labels, decode_model, decode_segments, decode_sequence,
                          decode_tracks, decode_triplets, decode_video_end, encode_features, encode_labels, encode_model,
                          encode_segments, encode_sequence, encode_tracks, encode_triplets, encode_video_end, read_trace,
@@ -72,14 +72,14 @@ def test_empty_feature_batch_is_valid():
 
 def test_sequence_round_trip_keeps_frame_indices():
     segs = [Segment("v", i, (0, 0, 2, 2), np.ones((2, 2), bool)) for i in (4, 5, 7)]
-    message = SequenceMessage("cam0", Sequence("v/0", "v", segs), features(3), "hog-color")
+    message = ClosedSequence("cam0", Sequence("v/0", "v", segs), features(3), "hog-color")
     back = decode_sequence(encode_sequence(message))
     assert back.sequence.sequence_id == "v/0" and [s.frame_index for s in back.sequence.segments] == [4, 5, 7]
     assert np.array_equal(back.features, message.features)
 
 
 def test_mask_shape_must_match_its_box():
-    payload = encode_sequence(SequenceMessage("cam0", Sequence("v/0", "v", [
+    payload = encode_sequence(ClosedSequence("cam0", Sequence("v/0", "v", [
         Segment("v", 1, (0, 0, 2, 2), np.ones((2, 2), bool))]), features(1), "x"))
     with pytest.raises(MessageError, match="does not match box"):
         decode_sequence(repack(payload, masks=[pack_array(np.ones((3, 2), bool))]))
@@ -148,7 +148,7 @@ def test_keys_table():
 
 
 def test_labels_selector_keeps_category_zero_and_drops_unset_filters():
-    from common.live_cli import labels_selector
+    from rws.live import labels_selector
     keys = Keys("rws")
     assert labels_selector(keys, "cam0", category=0) == "rws/labels/cam0?category=0"
     assert labels_selector(keys, masks=True, video=None, category=False) == "rws/labels?masks=true"

@@ -6,7 +6,7 @@ import pytest
 import zenoh
 
 from common.keys import Keys
-from common.live_cli import SERVICE_MODULES
+from rws.live import SERVICE_MODULES
 
 DEPLOY = os.path.join(os.path.dirname(__file__), "..", "deploy")
 

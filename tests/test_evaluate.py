@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import dataset_fixtures
-from common.cli import main
-from common.evaluate import (MATCHING_METHODS, METHODS, MaskSet, MethodParams, NoMasksError, collect_masks,
+from rws.cli import main
+from rws.evaluate import (MATCHING_METHODS, METHODS, MaskSet, MethodParams, NoMasksError, collect_masks,
                              matching_scores, run_methods)
 from common.recording import iter_recording
 from services.featurizer.extractors import make_extractor

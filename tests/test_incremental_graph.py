@@ -15,7 +15,7 @@ from services.grapher.queries import parse_parameters, select_rows
 from services.recorder.pacing import Pacer, parse_rate
 from services.tracker.live import LiveTracker, LiveTrackParams
 from services.trainer.live import LiveTrainer, load_projection
-from services.grapher.sampling import Triplets
+from common.types import Triplets
 from services.trainer.projection import TrainParams, embed, train_projection
 
 PARAMS = GraphParams(n_global_clusters=12, n_viewpoints=3)
@@ -294,6 +294,6 @@ def test_pacer_windows_and_rates():
 
 
 def test_the_grapher_settles_on_as_many_triplets_as_rws_eval_trains_on():
-    from common.evaluate import MethodParams
+    from rws.evaluate import MethodParams
     from services.grapher.service import build_parser
     assert build_parser().parse_args([]).settle_triplets == MethodParams().n_triplets

@@ -6,8 +6,8 @@ import re
 import numpy as np
 import pytest
 
-from common.live_cli import get_labels, labels_selector
-from common.live_eval import live_scores, mask_categories
+from rws.live import get_labels, labels_selector
+from rws.live_eval import live_scores, mask_categories
 from services.recorder.synth import generate, preset_config
 from live_harness import Pipeline, wait_until
 

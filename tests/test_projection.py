@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from services.grapher.sampling import Triplets
+from common.types import Triplets
 from services.trainer.projection import (Projection, TrainParams, embed, new_projection, soft_triplet_loss,
                                          train_projection, triplet_loss)
 

@@ -1,9 +1,10 @@
 import numpy as np
 import pytest
 
+from common.types import Triplets
 from services.grapher.graph import transition_matrix, walk_distribution
-from services.grapher.sampling import (Triplets, confidence, mask_triplets, random_walk_triplets,
-                                       tracking_triplets, transitive_triplets)
+from services.grapher.sampling import (confidence, mask_triplets, random_walk_triplets, tracking_triplets,
+                                       transitive_triplets)
 
 W = np.array([[0, 4.0, 1, 0], [4, 0, 0, 2], [1, 0, 0, 0], [0, 2, 0, 0]])
 

@@ -6,7 +6,7 @@ import pytest
 from common.codec import pack_array
 from common.messages import encode_frame
 from common.types import Frame, Intrinsics, Segment, Sequence
-from common.wire import (FeatureBatch, ModelVersion, SequenceMessage, TrackUpdate, TripletBatch, VideoEnd,
+from common.wire import (FeatureBatch, ModelVersion, ClosedSequence, TrackUpdate, TripletBatch, VideoEnd,
                          encode_features, encode_model, encode_segments, encode_sequence, encode_tracks,
                          encode_triplets, encode_video_end, split_frame)
 from live_harness import Pipeline, wait_until
@@ -36,7 +36,7 @@ def valid_payloads() -> dict[str, bytes]:
         "segments": encode_segments(decoded, packed, [segment]),
         "features": encode_features(FeatureBatch("cam0", "bad-video", 0, 0, "hog-color", [segment], features)),
         "video_end": encode_video_end(VideoEnd("cam0", "bad-video", 0, 1)),
-        "sequences": encode_sequence(SequenceMessage("cam0", Sequence("bad-video/0", "bad-video", [segment]),
+        "sequences": encode_sequence(ClosedSequence("cam0", Sequence("bad-video/0", "bad-video", [segment]),
                                                      features, "hog-color")),
         "triplets": encode_triplets(TripletBatch("bad", 0, 1, ["bad-video/0"], rows, rows, rows,
                                                  np.ones(1, np.float32))),

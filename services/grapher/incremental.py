@@ -33,12 +33,13 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import sparse
 
+from common.types import Triplets
 from common.validation import check_features
 from services.grapher.builder import GraphParams, SequenceGraph, combine_graph, global_cluster_count
 from services.grapher.graph import (_nearest_centroid, cluster_histograms, global_clusters, shared_cluster_counts,
                                     viewpoint_centroids, viewpoint_distance)
 from services.grapher.labels import category_labels, sequence_labels, stable_relabel
-from services.grapher.sampling import Triplets, mask_triplets, random_walk_triplets
+from services.grapher.sampling import mask_triplets, random_walk_triplets
 
 STATE_VERSION = 1
 

@@ -5,29 +5,10 @@ one mask of each sequence. All samplers take a ``seed`` and are vectorised.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
+from common.types import Triplets
 from services.grapher.graph import negative_distribution
-
-
-@dataclass
-class Triplets:
-    """Index triplets with a confidence each.
-
-    ``anchor``, ``positive``, ``negative`` are int arrays of equal length
-    (sequence indices or mask indices, as the producer documents);
-    ``confidence`` is float in [0, 1].
-    """
-
-    anchor: np.ndarray
-    positive: np.ndarray
-    negative: np.ndarray
-    confidence: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.anchor)
 
 
 def _draw_rows(probabilities: np.ndarray, rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -36,7 +36,7 @@ from common.journal import Journal, JournalRecord
 from common.runtime import (LABEL_EVENTS_CACHE, MODEL_CACHE, SEQUENCES_CACHE, TRIPLETS_CACHE, Received, Service,
                             add_service_arguments, default_state_dir)
 from common.streams import SourceGaps
-from common.wire import (LabelsEvent, LabelTable, ModelVersion, SequenceMessage, TripletBatch, decode_model,
+from common.wire import (LabelsEvent, LabelTable, ModelVersion, ClosedSequence, TripletBatch, decode_model,
                          decode_sequence, encode_labels, encode_labels_event, encode_triplets)
 from services.grapher.builder import GraphParams
 from services.grapher.incremental import IncrementalGraph
@@ -128,7 +128,7 @@ class GrapherWiring:
     def on_sequence(self, received: Received) -> None:
         self._accept(decode_sequence(received.payload), received.source, received.sn, received.payload)
 
-    def _accept(self, message: SequenceMessage, source: str, sn: int, payload: bytes | None) -> int:
+    def _accept(self, message: ClosedSequence, source: str, sn: int, payload: bytes | None) -> int:
         """Add a sequence (journaling it when ``payload`` is given); 1 if added, 0 if already known."""
         if source:
             self.gaps.observe(source, sn)

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.types import Sequence
+from common.types import ClosedSequence, Sequence
 from common.wire import FeatureBatch
 from services.tracker.tracking import MIN_TRACK_LENGTH, IoUTracker
 
@@ -46,14 +46,6 @@ class LiveTrackParams:
     min_sequence_length: int = MIN_TRACK_LENGTH
     idle_s: float = 30.0
     end_grace_s: float = 5.0
-
-
-@dataclass
-class ClosedSequence:
-    camera_id: str
-    sequence: Sequence
-    features: np.ndarray    # (len(sequence), d) float32, in the sequence's mask order
-    extractor: str
 
 
 @dataclass

@@ -14,9 +14,9 @@ import time
 
 from common.runtime import SEQUENCES_CACHE, VIDEO_END_CACHE, Received, Service, add_service_arguments
 from common.streams import reason_of
-from common.wire import (SequenceMessage, TrackUpdate, append_trace, decode_features, decode_video_end, encode_sequence,
-                         encode_tracks)
-from services.tracker.live import ClosedSequence, LiveTracker, LiveTrackParams
+from common.types import ClosedSequence
+from common.wire import TrackUpdate, append_trace, decode_features, decode_video_end, encode_sequence, encode_tracks
+from services.tracker.live import LiveTracker, LiveTrackParams
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -71,7 +71,7 @@ class TrackerWiring:
         for c in closed:
             publisher = self.service.publisher("sequences", self.service.keys.sequences(c.camera_id), reliable=True,
                                                cache=SEQUENCES_CACHE)
-            publisher.put(encode_sequence(SequenceMessage(c.camera_id, c.sequence, c.features, c.extractor)))
+            publisher.put(encode_sequence(c))
         self.service.info["sequences_closed"] = self.service.info.get("sequences_closed", 0) + len(closed)
         self.service.info["short_sequences_dropped"] = self.tracker.dropped_short
         self.service.info["frames_lost_before_tracking"] = self.tracker.frames_lost

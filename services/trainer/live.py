@@ -29,7 +29,7 @@ import torch
 
 from common.validation import check_features
 from common.wire import MODEL_TENSORS, ModelVersion, TripletBatch
-from services.grapher.sampling import Triplets
+from common.types import Triplets
 from services.trainer.projection import Projection, TrainParams, new_projection, train_steps
 
 CHECKPOINT_VERSION = 1

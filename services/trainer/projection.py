@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from common.validation import check_features
-from services.grapher.sampling import Triplets
+from common.types import Triplets
 
 
 class Projection(nn.Module):

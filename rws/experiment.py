@@ -10,10 +10,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.evaluate import (MaskSet, MethodParams, NoMasksError, cached_masks, collect_masks, feature_cache_key,
+from rws.evaluate import (MaskSet, MethodParams, NoMasksError, cached_masks, collect_masks, feature_cache_key,
                              matching_scores, run_methods)
 from common.recording import ReadStats, iter_recording, read_info
-from common.report import draw_accuracy_bars, draw_clusters, draw_graph, markdown_report
+from rws.report import draw_accuracy_bars, draw_clusters, draw_graph, markdown_report
 from common.types import Frame, GroundTruth
 from services.featurizer.extractors import make_extractor
 from services.recorder.datasets import open_dataset

@@ -10,7 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.optimize import linear_sum_assignment  # noqa: E402
 
-from common.evaluate import MATCHING_METHODS, METHODS, MaskSet  # noqa: E402
+from rws.evaluate import MATCHING_METHODS, METHODS, MaskSet  # noqa: E402
 from services.grapher.builder import SequenceGraph  # noqa: E402
 
 METHOD_TITLES = {

@@ -7,7 +7,7 @@ import os
 import sys
 import tempfile
 
-from common import live_cli
+from rws import live
 from common.recording import RecordingError
 
 DEFAULT_CACHE = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "rws")
@@ -86,8 +86,8 @@ def add_eval_parser(sub) -> None:
 
 
 def _eval_options(args):
-    from common.evaluate import MethodParams
-    from common.experiment import EvalOptions
+    from rws.evaluate import MethodParams
+    from rws.experiment import EvalOptions
     from services.grapher.builder import GraphParams
     from services.trainer.projection import TrainParams
     graph, train = GraphParams(), TrainParams()
@@ -111,8 +111,8 @@ def _eval_options(args):
 
 
 def print_tables(results: dict) -> None:
-    from common.evaluate import MATCHING_METHODS, METHODS
-    from common.report import MATCHING_TITLES, METHOD_TITLES
+    from rws.evaluate import MATCHING_METHODS, METHODS
+    from rws.report import MATCHING_TITLES, METHOD_TITLES
     for mode, r in results["modes"].items():
         print(f"\n{mode} segmentation: {r['n_masks']} masks, {r['n_sequences']} sequences, "
               f"{r['n_videos']} videos; skipped: {r['skipped'] or 'nothing'}")
@@ -132,7 +132,7 @@ def print_tables(results: dict) -> None:
 
 
 def cmd_eval(args) -> int:
-    from common.experiment import dataset_source, evaluate_source, recording_source
+    from rws.experiment import dataset_source, evaluate_source, recording_source
     if args.dataset is None:
         source = recording_source(args.source)
     else:
@@ -157,8 +157,8 @@ def add_demo_parser(sub) -> None:
 
 
 def cmd_demo(args) -> int:
-    from common.evaluate import MethodParams
-    from common.experiment import EvalOptions, evaluate_source, recording_source
+    from rws.evaluate import MethodParams
+    from rws.experiment import EvalOptions, evaluate_source, recording_source
     from services.recorder.synth import generate, preset_config
     out = args.out or tempfile.mkdtemp(prefix="rws-demo-")
     os.makedirs(out, exist_ok=True)
@@ -184,16 +184,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_synth_parser(sub)
     add_eval_parser(sub)
     add_demo_parser(sub)
-    live_cli.add_run_parser(sub)
-    live_cli.add_up_parser(sub)
-    live_cli.add_labels_parser(sub)
-    live_cli.add_status_parser(sub)
-    live_cli.add_record_parser(sub)
+    live.add_run_parser(sub)
+    live.add_up_parser(sub)
+    live.add_labels_parser(sub)
+    live.add_status_parser(sub)
+    live.add_record_parser(sub)
     return parser
 
 
-COMMANDS = {"synth": cmd_synth, "eval": cmd_eval, "demo": cmd_demo, "run": live_cli.cmd_run, "up": live_cli.cmd_up,
-            "labels": live_cli.cmd_labels, "status": live_cli.cmd_status, "record": live_cli.cmd_record}
+COMMANDS = {"synth": cmd_synth, "eval": cmd_eval, "demo": cmd_demo, "run": live.cmd_run, "up": live.cmd_up,
+            "labels": live.cmd_labels, "status": live.cmd_status, "record": live.cmd_record}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -23,14 +23,13 @@ from scipy.spatial.distance import cdist
 from tqdm import tqdm
 
 from common.metrics import best_f_beta, clustering_scores
-from common.types import Frame, GroundTruth, Segment, Sequence
+from common.types import Frame, GroundTruth, Segment, Sequence, Triplets
 from services.featurizer.crops import crop_segment
 from services.featurizer.extractors import FeatureExtractor
 from services.grapher.builder import GraphParams, SequenceGraph, build_graph
 from services.grapher.graph import viewpoint_centroids, viewpoint_distance
 from services.grapher.labels import category_labels
-from services.grapher.sampling import (Triplets, mask_triplets, random_walk_triplets, tracking_triplets,
-                                       transitive_triplets)
+from services.grapher.sampling import mask_triplets, random_walk_triplets, tracking_triplets, transitive_triplets
 from services.segmenter.quality import assign_instances, combine_quality, segmentation_quality
 from services.segmenter.segment import SegmenterParams, segment_frame
 from services.tracker.tracking import MIN_TRACK_LENGTH, IoUTracker

@@ -32,7 +32,7 @@ from common.zenoh_session import add_zenoh_arguments, client_arguments
 LOCAL_ROUTER = "tcp/127.0.0.1:7447"
 
 SERVICE_MODULES = {
-    "router": "common.router", "recorder": "services.recorder.service", "segmenter": "services.segmenter.service",
+    "router": "rws.router", "recorder": "services.recorder.service", "segmenter": "services.segmenter.service",
     "featurizer": "services.featurizer.service", "tracker": "services.tracker.service",
     "grapher": "services.grapher.service", "trainer": "services.trainer.service",
     "record": "services.recorder.record",
