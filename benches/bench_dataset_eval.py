@@ -39,10 +39,9 @@ import time
 import cv2
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-from dataset_fixtures import recording_to_rgbd_object  # noqa: E402  (the tests' layout writers)
-from common.recording import iter_recording  # noqa: E402
-from services.recorder.synth import default_recording  # noqa: E402
+from common.recording import iter_recording
+from rws.testing.datasets import recording_to_rgbd_object
+from services.recorder.synth import default_recording
 
 # frames of the full releases as their papers describe them, objects per frame, frame kind, depth (auto-seg)?
 # YCB-Video scenes show 3-9 objects; 5 per frame is our assumption, not a count.

@@ -14,17 +14,13 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # "one core": before open3d starts its thread pool
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-import scenes  # noqa: E402
-
-from services.segmenter.quality import segmentation_quality  # noqa: E402
-from services.segmenter.segment import segment_frame  # noqa: E402
+from rws.testing import scenes
+from services.segmenter.quality import segmentation_quality
+from services.segmenter.segment import segment_frame
 
 
 def bench_frames() -> list[tuple]:

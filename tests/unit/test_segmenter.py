@@ -11,9 +11,9 @@ import warnings
 
 import numpy as np
 import pytest
-import scenes  # tests/scenes.py, importable because pytest puts tests/ on sys.path
 
 from common.types import Segment
+from rws.testing import scenes
 from services.segmenter.quality import assign_instances, segmentation_quality
 from services.segmenter.segment import SegmentationError, SegmenterParams, label_convex_segments, segment_frame
 

@@ -8,7 +8,7 @@ import zenoh
 from common.keys import Keys
 from rws.live import SERVICE_MODULES
 
-DEPLOY = os.path.join(os.path.dirname(__file__), "..", "deploy")
+DEPLOY = os.path.join(os.path.dirname(__file__), "..", "..", "deploy")
 
 
 @pytest.mark.parametrize("name, mode", [("router", "router"), ("robot", "client"), ("workstation", "client")])

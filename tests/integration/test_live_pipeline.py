@@ -4,12 +4,11 @@ import os
 import re
 
 import numpy as np
-import pytest
 
 from rws.live import get_labels, labels_selector
 from rws.live_eval import live_scores, mask_categories
 from services.recorder.synth import generate, preset_config
-from live_harness import Pipeline, wait_until
+from rws.testing.live import Pipeline, wait_until
 
 SERVICES = ("segmenter", "featurizer", "tracker", "grapher", "trainer")
 
@@ -22,13 +21,6 @@ def tiny_recording(path, scenes):
                            colour_variation=0.0, shape_variation=0.3)
     generate(config, path)
     return str(path)
-
-
-@pytest.fixture
-def pipeline(tmp_path):
-    p = Pipeline(str(tmp_path))
-    yield p
-    p.close()
 
 
 def start_services(p: Pipeline, *, settle_triplets=6000):

@@ -3,21 +3,11 @@
 Real processes and a real router on loopback TCP (see live_harness).
 """
 import numpy as np
-import pytest
 
-import dataset_fixtures
 from common.recording import iter_recording
 from services.recorder.datasets import open_dataset
-from live_harness import Pipeline, wait_until
-
-CORE50_SAMPLE = "/work/shared/data/core50-sample"
-
-
-@pytest.fixture
-def pipeline(tmp_path):
-    p = Pipeline(str(tmp_path))
-    yield p
-    p.close()
+from rws.testing import datasets as dataset_fixtures
+from rws.testing.live import Pipeline, wait_until
 
 
 def stream_and_capture(p: Pipeline, capture: str, *recorder_arguments: str) -> list:
@@ -30,10 +20,10 @@ def stream_and_capture(p: Pipeline, capture: str, *recorder_arguments: str) -> l
     return [frame for frame, _ in iter_recording(capture, with_ground_truth=False)]
 
 
-def test_the_real_core50_sample_streams_frame_for_frame(pipeline, tmp_path):
+def test_the_real_core50_sample_streams_frame_for_frame(pipeline, tmp_path, core50_sample):
     captured = stream_and_capture(pipeline, str(tmp_path / "core50.mcap"),
-                                  "--dataset", "core50", "--root", CORE50_SAMPLE)
-    expected = [frame for frame, _ in open_dataset("core50", CORE50_SAMPLE).iter_frames()]
+                                  "--dataset", "core50", "--root", core50_sample)
+    expected = [frame for frame, _ in open_dataset("core50", core50_sample).iter_frames()]
     assert len(expected) == 90
     assert [(f.video_id, f.index) for f in captured] == [(f.video_id, f.index) for f in expected]
     for got, want in zip(captured, expected):

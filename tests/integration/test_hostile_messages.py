@@ -1,7 +1,6 @@
 """Malformed payloads on every input key of every service: each stays up, counts the rejects, keeps working."""
 import msgpack
 import numpy as np
-import pytest
 
 from common.codec import pack_array
 from common.messages import encode_frame
@@ -9,7 +8,7 @@ from common.types import Frame, Intrinsics, Segment, Sequence
 from common.wire import (FeatureBatch, ModelVersion, ClosedSequence, TrackUpdate, TripletBatch, VideoEnd,
                          encode_features, encode_model, encode_segments, encode_sequence, encode_tracks,
                          encode_triplets, encode_video_end, split_frame)
-from live_harness import Pipeline, wait_until
+from rws.testing.live import Pipeline, wait_until
 from test_live_pipeline import SERVICES, labels, start_services, tiny_recording
 
 NOT_MSGPACK = b"\xc1\xc1 definitely not msgpack"
@@ -78,13 +77,6 @@ def key_of(p: Pipeline, stream: str) -> str:
     per_camera = {"frame": p.keys.frame, "segments": p.keys.segments, "features": p.keys.features,
                   "video_end": p.keys.video_end, "sequences": p.keys.sequences, "tracks": p.keys.tracks}
     return per_camera[stream]("cam0") if stream in per_camera else getattr(p.keys, stream)
-
-
-@pytest.fixture
-def pipeline(tmp_path):
-    p = Pipeline(str(tmp_path))
-    yield p
-    p.close()
 
 
 def rejected(status: dict, stream: str) -> int:

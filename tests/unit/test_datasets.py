@@ -8,11 +8,8 @@ import numpy as np
 import pytest
 
 from services.recorder.datasets import DatasetError, open_dataset
-# tests/dataset_fixtures.py, importable because pytest puts tests/ on sys.path
-from dataset_fixtures import (BACKGROUND_MM, YCB_CLASSES, YCB_K, object_box, object_color, object_depth_mm, rgbd_loc,
+from rws.testing.datasets import (BACKGROUND_MM, YCB_CLASSES, YCB_K, object_box, object_color, object_depth_mm, rgbd_loc,
                               write_core50, write_folder, write_png, write_rgbd_object, write_ycb_video)
-
-CORE50_SAMPLE = "/work/shared/data/core50-sample"
 
 
 def read_all(source):
@@ -117,9 +114,8 @@ def test_core50_bad_files_are_counted_and_the_rest_read(tmp_path, caplog):
     assert "5 files or folders ignored" in summary
 
 
-@pytest.mark.skipif(not os.path.isdir(CORE50_SAMPLE), reason="real CORe50 sample not present")
-def test_core50_real_sample():
-    source = open_dataset("core50", CORE50_SAMPLE)
+def test_core50_real_sample(core50_sample):
+    source = open_dataset("core50", core50_sample)
     items = read_all(source)
     assert len(items) == 90 and source.skipped == {}
     assert len({f.video_id for f, _ in items}) == 90
@@ -134,7 +130,7 @@ def test_core50_real_sample():
         assert frame.index == index and source.category_names[category] == name
         obj = int(video.split("/o")[1])
         assert truth.instance_category == {obj: category} and (truth.instance_mask == obj).all()
-        bgr = cv2.imread(os.path.join(CORE50_SAMPLE, "core50_128x128", file))
+        bgr = cv2.imread(os.path.join(core50_sample, "core50_128x128", file))
         assert frame.color.shape == (128, 128, 3)
         assert np.array_equal(frame.color, bgr[..., ::-1])
     assert [f.video_id for f, _ in items[:3]] == ["s1/o3", "s1/o12", "s1/o16"]

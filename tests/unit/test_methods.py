@@ -1,0 +1,67 @@
+"""The compared methods and Table II on feature blobs whose categories are known."""
+import numpy as np
+import pytest
+
+from rws.evaluate import MATCHING_METHODS, METHODS, MaskSet, MethodParams, matching_scores, run_methods
+from services.trainer.projection import TrainParams
+
+FAST = MethodParams(n_triplets=600, train=TrainParams(epochs=1))
+
+
+def blob_masks(n_categories=3, instances=2, videos=2, frames=6, dim=16, seed=0) -> MaskSet:
+    """Masks with features around a centre per category plus an offset per instance."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(n_categories, dim)) * 4
+    rows, feats = [], []
+    s = v = 0
+    for c in range(n_categories):
+        for i in range(instances):
+            offset = rng.normal(size=dim)
+            for _ in range(videos):
+                for f in range(frames):
+                    feats.append(centres[c] + offset + 0.3 * rng.normal(size=dim))
+                    rows.append((s, v, f, c, c * instances + i + 1))
+                s += 1
+                v += 1
+    t = np.array(rows)
+    n = len(t)
+    return MaskSet(np.array(feats, np.float32), t[:, 0], t[:, 1], t[:, 2], t[:, 3], t[:, 4],
+                   np.zeros((n, 48, 48, 3), np.uint8), [f"s{k}" for k in range(s)], [f"v{k}" for k in range(v)])
+
+
+def test_run_methods_scores_every_method_over_seeds():
+    masks = blob_masks()
+    scores, labels, graph = run_methods(masks, 3, seeds=[0, 1], params=FAST)
+    assert set(scores) == set(METHODS)
+    for method in METHODS:
+        for metric in ("acc", "ari", "nmi"):
+            summary = scores[method][metric]
+            assert len(summary["runs"]) == 2
+            assert summary["mean"] == pytest.approx(np.mean(summary["runs"]))
+        assert 0 <= scores[method]["acc"]["mean"] <= 100
+        assert labels[method].shape == (len(masks.features),)
+    # well separated blobs: plain k-means recovers the categories exactly
+    assert scores["kmeans"]["acc"]["mean"] == 100.0
+    assert graph.weights.shape == (len(masks.sequence_ids),) * 2
+
+
+def test_seeded_methods_repeat_exactly():
+    masks = blob_masks()
+    a, _, _ = run_methods(masks, 3, seeds=[3], params=FAST, methods=["rws-weighted"])
+    b, _, _ = run_methods(masks, 3, seeds=[3], params=FAST, methods=["rws-weighted"])
+    assert a == b
+
+
+def test_more_categories_than_sequences_is_a_clear_error():
+    masks = blob_masks(n_categories=2, instances=1, videos=2)
+    with pytest.raises(ValueError, match="more than the 4 sequences"):
+        run_methods(masks, 5, seeds=[0], params=FAST)
+
+
+def test_matching_scores_are_f_half_in_unit_interval():
+    scores = matching_scores(blob_masks())
+    assert set(scores) == set(MATCHING_METHODS)
+    for method in MATCHING_METHODS:
+        assert 0.0 <= scores[method]["f_beta"] <= 1.0
+    # sequences of one instance are nearest to each other: viewpoint matching separates categories
+    assert scores["viewpoint-matching"]["f_beta"] > 0.9
