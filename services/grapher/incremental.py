@@ -33,6 +33,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy import sparse
 
+from common.store import GrowableRows
 from common.types import Triplets
 from common.validation import check_features
 from services.grapher.builder import GraphParams, SequenceGraph, combine_graph, global_cluster_count
@@ -42,27 +43,6 @@ from services.grapher.labels import category_labels, sequence_labels, stable_rel
 from services.grapher.sampling import mask_triplets, random_walk_triplets
 
 STATE_VERSION = 1
-
-
-class _Rows:
-    """A growable array along axis 0 (capacity doubles, so appends are amortised O(rows))."""
-
-    def __init__(self, shape_tail: tuple[int, ...], dtype, data: np.ndarray | None = None):
-        self._data = np.zeros((0, *shape_tail), dtype=dtype) if data is None else np.asarray(data, dtype=dtype)
-        self.n = len(self._data)
-
-    def append(self, rows: np.ndarray) -> None:
-        need = self.n + len(rows)
-        if need > len(self._data):
-            bigger = np.zeros((max(need, 2 * len(self._data), 16), *self._data.shape[1:]), dtype=self._data.dtype)
-            bigger[:self.n] = self._data[:self.n]
-            self._data = bigger
-        self._data[self.n:need] = rows
-        self.n = need
-
-    @property
-    def view(self) -> np.ndarray:
-        return self._data[:self.n]
 
 
 class _Square:
@@ -118,14 +98,14 @@ class IncrementalGraph:
         self.camera_ids: list[str] = []
         self.video_ids: list[str] = []
         self._row: dict[str, int] = {}
-        self._features: _Rows | None = None          # (n_masks, d) float32
-        self._mask_sequence = _Rows((), np.int64)    # (n_masks,) sequence row of each mask
-        self._lengths = _Rows((), np.int64)          # (n_sequences,) masks per sequence
-        self._cluster = _Rows((), np.int64)          # (n_masks,) global cluster of each mask
+        self._features: GrowableRows | None = None          # (n_masks, d) float32
+        self._mask_sequence = GrowableRows((), np.int64)    # (n_masks,) sequence row of each mask
+        self._lengths = GrowableRows((), np.int64)          # (n_sequences,) masks per sequence
+        self._cluster = GrowableRows((), np.int64)          # (n_masks,) global cluster of each mask
         self._centroids: np.ndarray | None = None    # (k, d) global cluster centroids
         self._fitted_masks = 0
         self._histograms: sparse.csr_matrix | None = None
-        self._viewpoints: _Rows | None = None        # (n_sequences, v, d)
+        self._viewpoints: GrowableRows | None = None        # (n_sequences, v, d)
         self._plus = _Square()
         self._minus = _Square()
         self.refits = 0
@@ -210,8 +190,8 @@ class IncrementalGraph:
         lengths = np.array([len(f) for *_, f in fresh], dtype=np.int64)
         local_sequence = np.repeat(np.arange(len(fresh)), lengths)
         if self._features is None:
-            self._features = _Rows((new_features.shape[1],), np.float32)
-            self._viewpoints = _Rows((self.params.n_viewpoints, new_features.shape[1]), np.float32)
+            self._features = GrowableRows((new_features.shape[1],), np.float32)
+            self._viewpoints = GrowableRows((self.params.n_viewpoints, new_features.shape[1]), np.float32)
         for sequence_id, camera_id, video_id, _ in fresh:
             self._row[sequence_id] = len(self.sequence_ids)
             self.sequence_ids.append(sequence_id)
@@ -250,7 +230,7 @@ class IncrementalGraph:
         np.add.at(sums, ids, self.features)
         # the mean of each cluster's masks: where later masks are assigned
         self._centroids = (sums / np.maximum(counts, 1)[:, None]).astype(np.float32)
-        self._cluster = _Rows((), np.int64, ids)
+        self._cluster = GrowableRows((), np.int64, ids)
         self._fitted_masks = self.n_masks
         self._histograms = cluster_histograms(ids, self.mask_sequence, self.n_sequences, k)
         self._plus.replace(shared_cluster_counts(self._histograms, self.params.plus_normalization))
@@ -327,11 +307,11 @@ class IncrementalGraph:
         graph.sequence_ids, graph.camera_ids, graph.video_ids = meta["sequence_ids"], meta["camera_ids"], meta["video_ids"]
         graph._row = {s: i for i, s in enumerate(graph.sequence_ids)}
         if graph.sequence_ids:
-            graph._features = _Rows(arrays["features"].shape[1:], np.float32, arrays["features"])
-            graph._viewpoints = _Rows(arrays["viewpoints"].shape[1:], np.float32, arrays["viewpoints"])
-            graph._mask_sequence = _Rows((), np.int64, arrays["mask_sequence"])
-            graph._lengths = _Rows((), np.int64, arrays["lengths"])
-            graph._cluster = _Rows((), np.int64, arrays["cluster"])
+            graph._features = GrowableRows(arrays["features"].shape[1:], np.float32, arrays["features"])
+            graph._viewpoints = GrowableRows(arrays["viewpoints"].shape[1:], np.float32, arrays["viewpoints"])
+            graph._mask_sequence = GrowableRows((), np.int64, arrays["mask_sequence"])
+            graph._lengths = GrowableRows((), np.int64, arrays["lengths"])
+            graph._cluster = GrowableRows((), np.int64, arrays["cluster"])
             graph._centroids = arrays["centroids"].astype(np.float32)
             graph._histograms = cluster_histograms(graph.cluster_ids, graph.mask_sequence, graph.n_sequences,
                                                    len(graph._centroids))

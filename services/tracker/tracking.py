@@ -130,3 +130,73 @@ def track_video(video_id: str, segments_per_frame: list[tuple[int, list[Segment]
         sequences.extend(tracker.update(frame_index, segments))
     sequences.extend(tracker.finish())
     return sorted(sequences, key=lambda s: int(s.sequence_id.rsplit("/", 1)[1]))
+
+
+class VideoTracks:
+    """One video's tracks with a payload carried along for every mask: masks in, closed sequences out.
+
+    The glue between a tracker and what a caller keeps per mask (the live
+    tracker its feature row, the offline experiment its crop and ground truth),
+    shared so that live and offline turn masks into sequences the same way.
+
+    Parameters
+    ----------
+    video_id : the video whose frames are fed, in order.
+    min_iou, max_gap : the :class:`IoUTracker`'s.
+    min_length : closed sequences with fewer masks are dropped (their payloads
+        too) and counted in ``dropped_short``.
+    by_instance : link masks by a given instance id instead of box IoU (a data
+        set whose videos are one tracked object each); its sequences, named
+        ``<video>/<instance>``, close only at :meth:`finish`, in order of first sight.
+
+    :meth:`add` returns the sequences that closed with that frame,
+    :meth:`finish` the rest; each comes as (sequence, payloads in mask order).
+    """
+
+    def __init__(self, video_id: str, min_iou: float = 0.3, max_gap: int = 1, min_length: int = MIN_TRACK_LENGTH,
+                 by_instance: bool = False):
+        self.video_id, self.min_length, self.by_instance = video_id, min_length, by_instance
+        self.tracker = IoUTracker(video_id, min_iou, max_gap)
+        self.dropped_short = 0
+        self._payloads: dict[int, object] = {}         # id(segment) -> payload
+        self._by_instance: dict[int, Sequence] = {}
+
+    def add(self, frame_index: int, segments: list[Segment], payloads: list,
+            instances: list[int] | None = None) -> list[tuple[Sequence, list]]:
+        """Track one frame's masks; ValueError (before anything changes) for a frame at or before the last one."""
+        if len(payloads) != len(segments):
+            raise ValueError(f"{len(segments)} segments but {len(payloads)} payloads")
+        if self.by_instance:
+            if instances is None or len(instances) != len(segments):
+                raise ValueError("linking by instance needs one instance id per segment")
+            for segment, instance in zip(segments, instances):
+                if instance not in self._by_instance:
+                    self._by_instance[instance] = Sequence(f"{self.video_id}/{instance}", self.video_id)
+                self._by_instance[instance].segments.append(segment)
+            closed: list[Sequence] = []
+        else:
+            closed = self.tracker.update(frame_index, segments)
+        for segment, payload in zip(segments, payloads):
+            self._payloads[id(segment)] = payload
+        return self._emit(closed)
+
+    def open_sequences(self) -> list[Sequence]:
+        return list(self._by_instance.values()) if self.by_instance else self.tracker.open_sequences()
+
+    def finish(self) -> list[tuple[Sequence, list]]:
+        """Close every open sequence (the end of the video)."""
+        if self.by_instance:
+            closed, self._by_instance = list(self._by_instance.values()), {}
+        else:
+            closed = self.tracker.finish()
+        return self._emit(closed)
+
+    def _emit(self, sequences: list[Sequence]) -> list[tuple[Sequence, list]]:
+        out = []
+        for sequence in sequences:
+            payloads = [self._payloads.pop(id(segment)) for segment in sequence.segments]
+            if len(sequence) < self.min_length:
+                self.dropped_short += 1
+                continue
+            out.append((sequence, payloads))
+        return out

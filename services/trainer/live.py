@@ -27,7 +27,7 @@ from dataclasses import asdict, replace
 import numpy as np
 import torch
 
-from common.validation import check_features
+from common.store import FeatureStore
 from common.wire import MODEL_TENSORS, ModelVersion, TripletBatch
 from common.types import Triplets
 from services.trainer.projection import Projection, TrainParams, new_projection, train_steps
@@ -36,54 +36,6 @@ CHECKPOINT_VERSION = 1
 CONTINUED_EPOCHS = 5
 # Batch ids remembered to refuse replays; a replay older than this many batches would be trained again.
 REMEMBERED_BATCHES = 10000
-
-
-class FeatureStore:
-    """Mask features of every sequence, as one growing (n_masks, d) array."""
-
-    def __init__(self) -> None:
-        self._data = np.zeros((0, 0), dtype=np.float32)
-        self.n = 0
-        self._rows: dict[str, tuple[int, int]] = {}   # sequence id -> (first row, length)
-
-    def __contains__(self, sequence_id: str) -> bool:
-        return sequence_id in self._rows
-
-    def __len__(self) -> int:
-        return len(self._rows)
-
-    @property
-    def features(self) -> np.ndarray:
-        return self._data[:self.n]
-
-    def add(self, sequence_id: str, features: np.ndarray) -> bool:
-        """Store a sequence's features; False if it was already stored."""
-        if sequence_id in self._rows:
-            return False
-        features = check_features(features, f"features of sequence {sequence_id}")
-        if self.n and features.shape[1] != self._data.shape[1]:
-            raise ValueError(f"sequence {sequence_id}: features have {features.shape[1]} dimensions, "
-                             f"the store has {self._data.shape[1]}")
-        need = self.n + len(features)
-        if need > len(self._data):
-            bigger = np.zeros((max(need, 2 * len(self._data), 256), features.shape[1]), dtype=np.float32)
-            if self.n:
-                bigger[:self.n] = self._data[:self.n]
-            self._data = bigger
-        self._data[self.n:need] = features
-        self._rows[sequence_id] = (self.n, len(features))
-        self.n = need
-        return True
-
-    def rows(self, sequence_ids: list[str], pairs: np.ndarray) -> np.ndarray:
-        """Row of each (index into sequence_ids, mask offset) pair; ValueError for an offset too large."""
-        table = np.array([self._rows[s] for s in sequence_ids], dtype=np.int64).reshape(-1, 2)
-        start, length = table[pairs[:, 0], 0], table[pairs[:, 0], 1]
-        if np.any(pairs[:, 1] >= length):
-            bad = int(np.argmax(pairs[:, 1] >= length))
-            raise ValueError(f"mask offset {int(pairs[bad, 1])} is beyond the {int(length[bad])} masks of "
-                             f"sequence {sequence_ids[int(pairs[bad, 0])]!r}")
-        return start + pairs[:, 1]
 
 
 def export_projection(model: Projection, version: int, trained_batches: int, trained_triplets: int,

@@ -5,8 +5,9 @@ import numpy as np
 import pytest
 
 from common.journal import Journal, JournalRecord
+from common.store import FeatureStore
 from common.streams import FrameGaps, SourceGaps
-from common.types import Segment
+from common.types import Segment, Triplets
 from common.wire import FeatureBatch, TripletBatch, decode_triplets, encode_triplets
 from services.grapher.builder import GraphParams, build_graph
 from services.grapher.graph import cluster_histograms, shared_cluster_counts, viewpoint_distance
@@ -15,7 +16,6 @@ from services.grapher.queries import parse_parameters, select_rows
 from services.recorder.pacing import Pacer, parse_rate
 from services.tracker.live import LiveTracker, LiveTrackParams
 from services.trainer.live import LiveTrainer, load_projection
-from common.types import Triplets
 from services.trainer.projection import TrainParams, embed, train_projection
 
 PARAMS = GraphParams(n_global_clusters=12, n_viewpoints=3)
@@ -297,3 +297,15 @@ def test_the_grapher_settles_on_as_many_triplets_as_rws_eval_trains_on():
     from rws.evaluate import MethodParams
     from services.grapher.service import build_parser
     assert build_parser().parse_args([]).settle_triplets == MethodParams().n_triplets
+
+
+def test_feature_store_grows_by_sequence_and_finds_rows_by_offset():
+    store = FeatureStore()
+    assert store.add("a", np.ones((3, 4), np.float32)) and store.add("b", 2 * np.ones((20, 4), np.float32))
+    assert not store.add("a", np.zeros((3, 4), np.float32))       # a sequence is stored once
+    assert store.n == 23 and len(store) == 2 and store.features.shape == (23, 4)
+    assert store.rows(["b", "a"], np.array([[0, 5], [1, 2]])).tolist() == [8, 2]
+    with pytest.raises(ValueError, match="beyond the 3 masks"):
+        store.rows(["a"], np.array([[0, 3]]))
+    with pytest.raises(ValueError, match="dimensions"):
+        store.add("c", np.ones((1, 5), np.float32))

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from common.types import Segment
-from services.tracker.tracking import IoUTracker, box_iou, match_boxes, track_video
+from services.tracker.tracking import IoUTracker, VideoTracks, box_iou, match_boxes, track_video
 
 
 def seg(frame, box):
@@ -49,3 +49,26 @@ def test_out_of_order_frame_is_rejected():
     tracker.update(3, [])
     with pytest.raises(ValueError, match="after frame 3"):
         tracker.update(2, [])
+
+
+def test_video_tracks_carry_each_masks_payload_and_drop_short_sequences():
+    tracks = VideoTracks("v", min_length=3)
+    closed = []
+    # a box moving slowly for 4 frames, and one seen in frame 0 only
+    closed += tracks.add(0, [seg(0, (0, 0, 10, 10)), seg(0, (50, 50, 60, 60))], ["a0", "b0"])
+    for f in (1, 2, 3):
+        closed += tracks.add(f, [seg(f, (f, 0, 10 + f, 10))], [f"a{f}"])
+    closed += tracks.finish()
+    assert [(s.sequence_id, payloads) for s, payloads in closed] == [("v/0", ["a0", "a1", "a2", "a3"])]
+    assert tracks.dropped_short == 1          # the one-frame track, closed after its gap of one frame
+    with pytest.raises(ValueError, match="arrived after"):
+        tracks.add(3, [seg(3, (0, 0, 10, 10))], ["late"])
+
+
+def test_video_tracks_by_instance_link_masks_of_one_instance_whatever_their_boxes():
+    tracks = VideoTracks("v", min_length=2, by_instance=True)
+    assert tracks.add(0, [seg(0, (0, 0, 10, 10)), seg(0, (50, 50, 60, 60))], ["x0", "y0"], [7, 9]) == []
+    assert tracks.add(1, [seg(1, (80, 80, 90, 90))], ["x1"], [7]) == []
+    closed = tracks.finish()
+    assert [(s.sequence_id, p) for s, p in closed] == [("v/7", ["x0", "x1"])]
+    assert tracks.dropped_short == 1
