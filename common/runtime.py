@@ -33,6 +33,7 @@ import queue
 import re
 import signal
 import socket
+import sys
 import threading
 import time
 from collections import defaultdict
@@ -104,11 +105,40 @@ def add_service_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
 
 
-def limit_threads(n: int) -> None:
-    import torch
+def limit_threads(n: int, uses_torch: bool = False) -> None:
+    """At most ``n`` CPU threads for BLAS/OpenMP pools (threadpoolctl) and, where used, torch.
+
+    torch is imported only when the service says it uses it or when the
+    process already imported it: a service without torch (the router, the
+    tracker) must not pay for its import.
+    """
     from threadpoolctl import threadpool_limits
-    torch.set_num_threads(max(1, n))
+    if uses_torch or "torch" in sys.modules:
+        import torch
+        torch.set_num_threads(max(1, n))
     threadpool_limits(max(1, n))
+
+
+def run_service(name: str, build_parser: Callable[[], argparse.ArgumentParser], wiring: Callable,
+                argv: list[str] | None = None, *, uses_torch: bool = False) -> int:
+    """Every service's main: parse the flags, open the Service, build the stage's wiring, run until stopped.
+
+    ``wiring(service, args)`` declares the stage's subscribers and jobs. A
+    :class:`common.params.ConfigError` it raises (flags that cannot be used
+    as given, such as flags that differ from the saved state) is logged and
+    the process exits with code 2.
+    """
+    from common.params import ConfigError
+    args = build_parser().parse_args(argv)
+    service = Service(name, args, uses_torch=uses_torch)
+    try:
+        wiring(service, args)
+    except ConfigError as exc:
+        log.error("%s cannot start: %s", name, exc)
+        service.close()
+        return 2
+    service.run()
+    return 0
 
 
 class Publisher:
@@ -132,10 +162,10 @@ class Publisher:
 class Service:
     """One running service: call the declare methods, then :meth:`run`."""
 
-    def __init__(self, name: str, args: argparse.Namespace):
+    def __init__(self, name: str, args: argparse.Namespace, uses_torch: bool = False):
         logging.basicConfig(level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
                             format=f"%(asctime)s %(levelname)s {name}: %(message)s", force=True)
-        limit_threads(getattr(args, "threads", 1))
+        limit_threads(getattr(args, "threads", 1), uses_torch)
         if getattr(args, "nice", 0):
             os.nice(args.nice)
         self.name = name

@@ -8,28 +8,31 @@ import sys
 import tempfile
 
 from rws import live
+from common.params import add_params, params_from_args, parse_categories, positive_int
 from common.recording import RecordingError
 
 DEFAULT_CACHE = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "rws")
 
+_positive_int = positive_int
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
+# rws eval's flags, generated from the stages' own parameter dataclasses (field names)
+EVAL_GRAPH = ("lam", "horizon", "n_global_clusters")
+EVAL_TRAIN = ("epochs", "alpha")
+EVAL_METHODS = ("n_triplets",)
 
 
 def add_synth_parser(sub) -> None:
     p = sub.add_parser("synth", help="render a synthetic RGB-D benchmark recording (MCAP)",
                        description="Render a synthetic RGB-D benchmark with Open3D's CPU ray caster and "
                                    "write it as one MCAP recording with ground truth.")
-    p.add_argument("--preset", choices=["turntable", "tabletop"], default="turntable",
+    from services.recorder.presets import preset_names
+    p.add_argument("--preset", choices=preset_names(), default="turntable",
                    help="turntable: one object per video rotating a full turn (CORe50-like); "
                         "tabletop: 3-6 objects on a table seen by a moving camera (YCB-like)")
     p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same recording")
     p.add_argument("--out", required=True, help="output MCAP file")
-    p.add_argument("--categories", type=_positive_int, help="number of categories (preset default: 10)")
+    p.add_argument("--rendered-categories", type=_positive_int,
+                   help="how many categories to render (preset default: 10)")
     p.add_argument("--instances", type=_positive_int, help="instances per category (preset default: 5)")
     p.add_argument("--videos-per-instance", type=_positive_int, help="turntable: videos of each instance")
     p.add_argument("--scenes", type=_positive_int, help="tabletop: number of videos")
@@ -39,7 +42,7 @@ def add_synth_parser(sub) -> None:
 
 def cmd_synth(args) -> int:
     from services.recorder.synth import generate, preset_config
-    overrides = {k: v for k, v in {"n_categories": args.categories, "instances_per_category": args.instances,
+    overrides = {k: v for k, v in {"n_categories": args.rendered_categories, "instances_per_category": args.instances,
                                    "videos_per_instance": args.videos_per_instance, "n_scenes": args.scenes,
                                    "frames_per_video": args.frames}.items() if v is not None}
     config = preset_config(args.preset, seed=args.seed, **overrides)
@@ -50,14 +53,19 @@ def cmd_synth(args) -> int:
 
 
 def add_eval_parser(sub) -> None:
-    from services.tracker.tracking import MIN_TRACK_LENGTH
+    from rws.params import MethodParams
+    from services.featurizer.featurize import FeaturizerParams
+    from services.grapher.params import GraphParams
+    from services.recorder.datasets import dataset_names
+    from services.tracker.live import LiveTrackParams
+    from services.trainer.params import TrainParams
     p = sub.add_parser("eval", help="run the paper's experiment on a recording and write its tables",
                        description="Segment, track and featurize a recording, then compare features + k-means, "
                                    "tracking, transitive invariance and our random-walk variants (Table I) "
                                    "and the sequence-matching methods (Table II).")
     p.add_argument("source", metavar="PATH",
                    help="MCAP recording made by `rws synth` or `rws record`, or with --dataset a data set folder")
-    p.add_argument("--dataset", choices=["core50", "rgbd-object", "ycb-video", "folder"],
+    p.add_argument("--dataset", choices=dataset_names(),
                    help="read PATH as this published data set layout instead of a recording")
     p.add_argument("--stride", type=_positive_int, default=1, help="with --dataset: keep every Nth frame of a video")
     p.add_argument("--max-frames", type=_positive_int, help="with --dataset: read at most this many frames")
@@ -66,46 +74,31 @@ def add_eval_parser(sub) -> None:
     p.add_argument("--seg", choices=["given", "auto", "both"], default="both",
                    help="segmentation: given (ground-truth masks), auto (our depth segmenter) or both")
     p.add_argument("--seeds", type=_positive_int, default=3, help="number of seeds (0..N-1) to average over")
-    p.add_argument("--k", type=_positive_int, help="number of categories K (default: the true number)")
-    p.add_argument("--min-sequence-length", type=_positive_int, default=MIN_TRACK_LENGTH,
-                   help=f"tracks shorter than this many frames are dropped as segmentation flicker (default "
-                        f"{MIN_TRACK_LENGTH}); a data set's own per-object videos need only 2")
+    p.add_argument("--categories", type=parse_categories,
+                   help="number of categories K, a positive integer (default: the true number; 'auto' is not "
+                        "available yet)")
+    add_params(p, LiveTrackParams, only=["min_sequence_length"])
     p.add_argument("--json", help="write all numbers to this JSON file")
     p.add_argument("--report", help="write report.md and PNG pictures into this folder")
-    p.add_argument("--extractor", choices=["efficientnet-lite0", "hog-color"], default="efficientnet-lite0",
-                   help="generic features Phi")
+    add_params(p, FeaturizerParams, only=["extractor"])
     p.add_argument("--cache-dir", default=DEFAULT_CACHE, help="where extracted features are cached")
     p.add_argument("--no-cache", action="store_true", help="always extract features again")
-    p.add_argument("--lam", help="lambda of W = max(lam W+ - W-, 0), or 'auto' (default)")
-    p.add_argument("--horizon", type=_positive_int, help="random-walk horizon H (default 3)")
-    p.add_argument("--global-clusters", type=_positive_int, help="global k-means clusters for W+ (default 500)")
-    p.add_argument("--triplets", type=_positive_int, help="triplets per training run (default 20000)")
-    p.add_argument("--epochs", type=_positive_int, help="training epochs (default 10)")
-    p.add_argument("--alpha", type=float, help="triplet margin alpha (default 2.0, in units of the standardised features)")
+    add_params(p, GraphParams, only=EVAL_GRAPH)
+    add_params(p, MethodParams, only=EVAL_METHODS)
+    add_params(p, TrainParams, only=EVAL_TRAIN)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def _eval_options(args):
-    from rws.evaluate import MethodParams
     from rws.experiment import EvalOptions
-    from services.grapher.builder import GraphParams
-    from services.trainer.projection import TrainParams
-    graph, train = GraphParams(), TrainParams()
-    if args.lam is not None:
-        graph.lam = args.lam if args.lam == "auto" else float(args.lam)
-    if args.horizon is not None:
-        graph.horizon = args.horizon
-    if args.global_clusters is not None:
-        graph.n_global_clusters = args.global_clusters
-    if args.epochs is not None:
-        train.epochs = args.epochs
-    if args.alpha is not None:
-        train.alpha = args.alpha
-    methods = MethodParams(graph=graph, train=train)
-    if args.triplets is not None:
-        methods.n_triplets = args.triplets
+    from rws.params import MethodParams
+    from services.grapher.params import GraphParams
+    from services.trainer.params import TrainParams
+    methods = params_from_args(MethodParams, args, only=EVAL_METHODS,
+                               base=MethodParams(graph=params_from_args(GraphParams, args, only=EVAL_GRAPH),
+                                                 train=params_from_args(TrainParams, args, only=EVAL_TRAIN)))
     modes = ("given", "auto") if args.seg == "both" else (args.seg,)
-    return EvalOptions(segmentations=modes, seeds=tuple(range(args.seeds)), n_categories=args.k,
+    return EvalOptions(segmentations=modes, seeds=tuple(range(args.seeds)), n_categories=args.categories,
                        extractor=args.extractor, methods=methods, min_sequence_length=args.min_sequence_length,
                        cache_dir=None if args.no_cache else args.cache_dir, progress=not args.quiet)
 

@@ -26,14 +26,15 @@ from common.metrics import best_f_beta, clustering_scores
 from common.types import Frame, GroundTruth, Segment, Sequence, Triplets
 from services.featurizer.crops import crop_segment
 from services.featurizer.extractors import FeatureExtractor
-from services.grapher.builder import GraphParams, SequenceGraph, build_graph
+from services.grapher.builder import SequenceGraph, build_graph
 from services.grapher.graph import viewpoint_centroids, viewpoint_distance
 from services.grapher.labels import category_labels
 from services.grapher.sampling import mask_triplets, random_walk_triplets, tracking_triplets, transitive_triplets
 from services.segmenter.quality import assign_instances, combine_quality, segmentation_quality
 from services.segmenter.segment import SegmenterParams, segment_frame
-from services.tracker.tracking import MIN_TRACK_LENGTH, IoUTracker
+from services.tracker.tracking import MIN_TRACK_LENGTH, VideoTracks
 from services.trainer.projection import TrainParams, embed, train_projection
+from rws.params import MethodParams  # noqa: F401  (defined beside the flags, without torch)
 
 log = logging.getLogger(__name__)
 
@@ -97,12 +98,12 @@ class MaskSet:
 
 
 @dataclass
-class _VideoState:
-    tracker: IoUTracker
-    # per segment (by id): (crop, thumbnail, category, instance)
-    extras: dict[int, tuple[np.ndarray, np.ndarray, int, int]] = field(default_factory=dict)
-    sequences: list[Sequence] = field(default_factory=list)
-    by_instance: dict[int, Sequence] = field(default_factory=dict)
+class _OpenVideo:
+    """A video being read: its tracks (each mask's payload is (crop, thumbnail, category, instance)) and the
+    sequences closed so far, featurized together when the video ends."""
+
+    tracks: VideoTracks
+    closed: list[tuple[Sequence, list]] = field(default_factory=list)
 
 
 def _gt_segments(frame: Frame, gt: GroundTruth) -> list[tuple[Segment, int]]:
@@ -149,7 +150,7 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
         raise ValueError("track_by_instance needs given segmentation")
     segmenter_params = segmenter_params or SegmenterParams()
     skipped = _Counter()
-    states: dict[str, _VideoState] = {}
+    states: dict[str, _OpenVideo] = {}
     pending_crops: list[np.ndarray] = []
     features: list[np.ndarray] = []
     rows: list[tuple[int, int, int, int, int]] = []  # sequence, video, frame, category, instance
@@ -169,17 +170,15 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
 
     def close(video_id: str) -> None:
         state = states.pop(video_id)
-        state.sequences.extend(state.tracker.finish())
+        state.closed.extend(state.tracks.finish())
+        if state.tracks.dropped_short:
+            skipped.add(f"sequences shorter than {shortest} frames", state.tracks.dropped_short)
         video = len(video_ids)
         video_ids.append(video_id)
-        for sequence in state.sequences:
-            if len(sequence) < shortest:
-                skipped.add(f"sequences shorter than {shortest} frames")
-                continue
+        for sequence, payloads in state.closed:
             s = len(sequence_ids)
             sequence_ids.append(sequence.sequence_id)
-            for segment in sequence.segments:
-                crop, thumb, category, instance = state.extras[id(segment)]
+            for segment, (crop, thumb, category, instance) in zip(sequence.segments, payloads):
                 pending_crops.append(crop)
                 thumbnails.append(thumb)
                 rows.append((s, video, segment.frame_index, category, instance))
@@ -202,7 +201,8 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
             if frame.video_id in video_ids:
                 log.warning("video %s resumes after another video; its later frames form new sequences",
                             frame.video_id)
-            states[frame.video_id] = _VideoState(IoUTracker(frame.video_id, min_iou, max_gap))
+            states[frame.video_id] = _OpenVideo(VideoTracks(frame.video_id, min_iou, max_gap, shortest,
+                                                            by_instance=track_by_instance))
         state = states[frame.video_id]
         if frame.color.size == 0:
             skipped.add("empty frames")
@@ -226,24 +226,18 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
                 quality_masks.append(gt.instance_mask)
                 if len(quality_segments) >= 200:
                     flush_quality()
-        if track_by_instance:
-            for segment, instance in labelled:
-                if instance not in state.by_instance:
-                    state.by_instance[instance] = Sequence(f"{frame.video_id}/{instance}", frame.video_id)
-                    state.sequences.append(state.by_instance[instance])
-                state.by_instance[instance].segments.append(segment)
-        else:
-            try:
-                state.sequences.extend(state.tracker.update(frame.index, [s for s, _ in labelled]))
-            except ValueError as exc:
-                skipped.add("frames out of order")
-                log.warning("skipped a frame: %s", exc)
-                continue
+        payloads = []
         for segment, instance in labelled:
             crop = crop_segment(frame.color, segment, context=crop_context)
             thumb = cv2.resize(crop, (THUMBNAIL, THUMBNAIL), interpolation=cv2.INTER_AREA)
             category = gt.instance_category.get(instance, -1) if (gt is not None and instance > 0) else -1
-            state.extras[id(segment)] = (crop, thumb, int(category), int(instance) if instance > 0 else -1)
+            payloads.append((crop, thumb, int(category), int(instance) if instance > 0 else -1))
+        try:
+            state.closed.extend(state.tracks.add(frame.index, [s for s, _ in labelled], payloads,
+                                                 [i for _, i in labelled]))
+        except ValueError as exc:
+            skipped.add("frames out of order")
+            log.warning("skipped a frame: %s", exc)
     for other in list(states):
         close(other)
     flush_features(force=True)
@@ -255,23 +249,6 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     return MaskSet(np.concatenate(features).astype(np.float32), table[:, 0], table[:, 1], table[:, 2],
                    table[:, 3], table[:, 4], np.stack(thumbnails), sequence_ids, video_ids, dict(skipped),
                    combine_quality(quality_parts))
-
-
-@dataclass
-class MethodParams:
-    """Everything the compared methods share.
-
-    n_triplets : sequence triplets sampled per training run (each becomes one
-        mask triplet).
-    positive_self : whether a walk may return the anchor's own sequence as its
-        positive (see random_walk_triplets).
-    """
-
-    graph: GraphParams = field(default_factory=GraphParams)
-    train: TrainParams = field(default_factory=TrainParams)
-    n_triplets: int = 20000
-    positive_self: bool = True
-    kmeans_n_init: int = 10
 
 
 def _train_and_cluster(masks: MaskSet, triplets: Triplets, params: TrainParams, n_categories: int,

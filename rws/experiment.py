@@ -12,6 +12,7 @@ import numpy as np
 
 from rws.evaluate import (MaskSet, MethodParams, NoMasksError, cached_masks, collect_masks, feature_cache_key,
                              matching_scores, run_methods)
+from common.params import require_categories
 from common.recording import ReadStats, iter_recording, read_info
 from rws.report import draw_accuracy_bars, draw_clusters, draw_graph, markdown_report
 from common.types import Frame, GroundTruth
@@ -60,7 +61,7 @@ def recording_source(path: str) -> Source:
 class EvalOptions:
     segmentations: tuple[str, ...] = ("given", "auto")
     seeds: tuple[int, ...] = (0, 1, 2)
-    n_categories: int | None = None      # K; default: the number of true categories
+    n_categories: int | str | None = None   # K; default: the number of true categories ("auto": not yet)
     extractor: str = "efficientnet-lite0"
     methods: MethodParams = field(default_factory=MethodParams)
     segmenter: SegmenterParams = field(default_factory=SegmenterParams)
@@ -83,6 +84,7 @@ def _json_safe(value):
 def evaluate_source(source: Source, options: EvalOptions, json_path: str | None = None,
                     report_dir: str | None = None) -> dict:
     """Run every segmentation mode and method; write the JSON and the report if asked."""
+    require_categories(options.n_categories)      # "auto" (K estimation) is not implemented yet
     extractor = make_extractor(options.extractor)
     results: dict = {"recording": source.name, "seeds": list(options.seeds), "extractor": extractor.name,
                      "category_names": source.category_names, "modes": {}}

@@ -242,11 +242,17 @@ def add_up_parser(sub) -> None:
                    help=f"router endpoint (default {LOCAL_ROUTER}; a free port if that one is taken)")
     p.add_argument("--namespace", default="rws", help="key prefix (default rws)")
     p.add_argument("--state-dir", help="where services keep state and logs (default: a new temporary folder)")
-    p.add_argument("--extractor", choices=["efficientnet-lite0", "hog-color"], default="efficientnet-lite0")
-    p.add_argument("--categories", type=int, help="K (default: the recording's number of categories)")
+    from common.params import add_params, parse_categories
+    from services.featurizer.featurize import FeaturizerParams
+    from services.grapher.params import GraphParams
+    add_params(p, FeaturizerParams, only=["extractor"])
+    p.add_argument("--categories", type=parse_categories,
+                   help="K, a positive integer (default: the recording's number of categories; 'auto' is not "
+                        "available yet)")
     p.add_argument("--rate", default="max", help="recorder rate: max (default), recorded or frames per second")
     p.add_argument("--duration", type=float, help="stop everything after this many seconds (default: Ctrl-C)")
     p.add_argument("--rows", type=int, default=15, help="label rows printed per refresh (default 15)")
+    add_params(p.add_argument_group("graph (passed on to the grapher)"), GraphParams)
 
 
 def free_endpoint(endpoint: str) -> str:
@@ -336,7 +342,9 @@ def wait_alive(session, keys: Keys, services, timeout: float, processes: Process
 
 def cmd_up(args) -> int:
     import zenoh
+    from common.params import params_from_args, to_argv
     from common.recording import read_info
+    from services.grapher.params import GraphParams
     from common.wire import decode_labels_event
     from common.zenoh_session import open_client
     state = args.state_dir or tempfile.mkdtemp(prefix="rws-up-")
@@ -357,7 +365,7 @@ def cmd_up(args) -> int:
         for name in PIPELINE:
             extra = {"featurizer": ["--extractor", args.extractor],   # one thread: see bench_pipeline
                      "grapher": ["--state-dir", os.path.join(state, "grapher"), "--categories", str(categories),
-                                 "--nice", "10"],
+                                 "--nice", "10", *to_argv(params_from_args(GraphParams, args))],
                      "trainer": ["--state-dir", os.path.join(state, "trainer"), "--nice", "10"]}.get(name, [])
             processes.start(name, SERVICE_MODULES[name], client + extra)
         print(f"router on {endpoint}, namespace {args.namespace!r}; logs in {processes.log_dir}", flush=True)

@@ -9,13 +9,17 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
-import torch
 
-from services.featurizer import backbone
 from services.featurizer.crops import BACKGROUND_GREY
+
+# torch and the backbone (timm) are imported by the extractor that needs them, when it is built:
+# importing this module (for the registry's names, or the HOG extractor) costs no torch import.
+if TYPE_CHECKING:
+    import torch
 
 
 def _check_crops(crops: Sequence[np.ndarray]) -> None:
@@ -75,10 +79,13 @@ class EfficientNetLite0Extractor(FeatureExtractor):
     """
 
     name = "efficientnet-lite0"
-    dim = backbone.FEATURE_DIM
+    dim = 1280      # backbone.FEATURE_DIM (checked when the model is built)
 
     def __init__(self, input_size: int = 160, batch_size: int = 64, num_threads: int | None = None,
                  channels_last: bool = True, weights_path: str | None = None):
+        import torch
+        from services.featurizer import backbone
+        assert backbone.FEATURE_DIM == self.dim
         if int(input_size) != input_size or input_size < 32:
             raise ValueError(f"input_size must be an integer >= 32, got {input_size!r}")
         if int(batch_size) != batch_size or batch_size < 1:
@@ -94,6 +101,8 @@ class EfficientNetLite0Extractor(FeatureExtractor):
             self.model = self.model.to(memory_format=torch.channels_last)
 
     def _to_tensor(self, crops: Sequence[np.ndarray]) -> torch.Tensor:
+        import torch
+        from services.featurizer import backbone
         # Bicubic enlarging, as timm's evaluation transform for this model.
         batch = np.stack([_resize(c, self.input_size, cv2.INTER_CUBIC) for c in crops])
         x = torch.from_numpy(batch).permute(0, 3, 1, 2).float()
@@ -102,6 +111,8 @@ class EfficientNetLite0Extractor(FeatureExtractor):
         return x.contiguous(memory_format=memory_format)
 
     def _run(self, images: Sequence[np.ndarray], head: bool) -> np.ndarray:
+        import torch
+        from services.featurizer import backbone
         _check_crops(images)
         width = backbone.NUM_CLASSES if head else self.dim
         if len(images) == 0:
@@ -131,6 +142,8 @@ class EfficientNetLite0Extractor(FeatureExtractor):
         Class names: ``timm.data.ImageNetInfo().index_to_description(index)``.
         Meant for checking that the weights loaded correctly.
         """
+        import torch
+        from services.featurizer import backbone
         if int(top_k) != top_k or not 1 <= top_k <= backbone.NUM_CLASSES:
             raise ValueError(f"top_k must be an integer in 1..{backbone.NUM_CLASSES}, got {top_k!r}")
         probabilities = torch.from_numpy(self._run(images, head=True)).softmax(dim=1)
@@ -236,10 +249,16 @@ class HogColorExtractor(FeatureExtractor):
         return np.stack([self._one(np.ascontiguousarray(c)) for c in crops])
 
 
-_EXTRACTORS: dict[str, type[FeatureExtractor]] = {
+EXTRACTORS: dict[str, type[FeatureExtractor]] = {
     EfficientNetLite0Extractor.name: EfficientNetLite0Extractor,
     HogColorExtractor.name: HogColorExtractor,
 }
+_EXTRACTORS = EXTRACTORS    # the former private name
+
+
+def extractor_names() -> list[str]:
+    """The names :func:`make_extractor` knows, in registry order (the choices of every --extractor flag)."""
+    return list(EXTRACTORS)
 
 
 def make_extractor(name: str, **kwargs) -> FeatureExtractor:
@@ -247,6 +266,6 @@ def make_extractor(name: str, **kwargs) -> FeatureExtractor:
 
     ``kwargs`` go to its constructor. Raises ValueError for an unknown name.
     """
-    if name not in _EXTRACTORS:
-        raise ValueError(f"unknown extractor {name!r}; choose one of {sorted(_EXTRACTORS)}")
-    return _EXTRACTORS[name](**kwargs)
+    if name not in EXTRACTORS:
+        raise ValueError(f"unknown extractor {name!r}; choose one of {sorted(EXTRACTORS)}")
+    return EXTRACTORS[name](**kwargs)

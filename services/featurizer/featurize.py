@@ -6,13 +6,25 @@ crops however many segments a recording holds.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 from tqdm import tqdm
 
+from common.params import param
 from common.types import Frame, Segment
 from services.featurizer.crops import crop_segment
-from services.featurizer.extractors import FeatureExtractor
+from services.featurizer.extractors import FeatureExtractor, extractor_names
+
+
+@dataclass(frozen=True)
+class FeaturizerParams:
+    """The featurizer's parameters (the live service's flags; rws eval's --extractor)."""
+
+    extractor: str = param("efficientnet-lite0", choices=extractor_names,
+                           help="generic features Phi: an ImageNet CNN or the weight-free HOG + colour histogram")
+    crop_context: float = param(0.1, help="margin around each mask's box, as a fraction of its longer side "
+                                          "(as rws eval)")
 
 
 def featurize(pairs: Sequence[tuple[np.ndarray, Segment]], extractor: FeatureExtractor,

@@ -12,26 +12,25 @@ import time
 
 import numpy as np
 
-from common.runtime import FEATURES_CACHE, SEGMENTS_CACHE, Received, Service, add_service_arguments
+from common.params import add_params, params_from_args
+from common.runtime import FEATURES_CACHE, SEGMENTS_CACHE, Received, Service, add_service_arguments, run_service
 from common.wire import FeatureBatch, append_trace, decode_segments, encode_features
 from services.featurizer.extractors import make_extractor
-from services.featurizer.featurize import featurize
+from services.featurizer.featurize import FeaturizerParams, featurize
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rws run featurizer", description="Crop each mask and extract its features.")
     add_service_arguments(p)
-    p.add_argument("--extractor", choices=["efficientnet-lite0", "hog-color"], default="efficientnet-lite0",
-                   help="generic features Phi (default efficientnet-lite0, as rws eval)")
-    p.add_argument("--crop-context", type=float, default=0.1,
-                   help="margin around each mask's box, as a fraction of its longer side (as rws eval: 0.1)")
+    add_params(p, FeaturizerParams)
     return p
 
 
 class FeaturizerWiring:
-    def __init__(self, service: Service, extractor_name: str, crop_context: float):
-        self.service, self.crop_context = service, crop_context
-        self.extractor = make_extractor(extractor_name)
+    def __init__(self, service: Service, args: argparse.Namespace):
+        params = params_from_args(FeaturizerParams, args)
+        self.service, self.crop_context = service, params.crop_context
+        self.extractor = make_extractor(params.extractor)
         service.info["extractor"] = self.extractor.name
         service.subscribe("segments", service.keys.segments(), self.on_segments, reliable=True,
                           history=SEGMENTS_CACHE)
@@ -52,11 +51,7 @@ class FeaturizerWiring:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    service = Service("featurizer", args)
-    FeaturizerWiring(service, args.extractor, args.crop_context)
-    service.run()
-    return 0
+    return run_service("featurizer", build_parser, FeaturizerWiring, argv, uses_torch=True)
 
 
 if __name__ == "__main__":

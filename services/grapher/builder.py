@@ -9,38 +9,7 @@ from common.validation import check_features
 from services.grapher.graph import (auto_lambda, cluster_histograms, combine, global_clusters,
                                     shared_cluster_counts, transition_matrix, viewpoint_centroids,
                                     viewpoint_distance, walk_distribution)
-
-
-@dataclass
-class GraphParams:
-    """Parameters of the similarity graph and its random walk.
-
-    n_global_clusters : k of the global k-means behind W+ (paper: 500).
-    min_masks_per_cluster : k is capped at n_masks / this, so that a global
-        cluster can hold the same viewpoint of an object in several sequences
-        (the paper's 500 clusters over CORe50's ~165,000 frames hold hundreds
-        each); with k near n_masks every mask is alone and W+ is empty.
-    n_viewpoints : viewpoint centroids per sequence behind W- (paper: 5).
-    lam : lambda in W = max(lambda W+ - W-, 0) (paper: 0.1 on CORe50 with
-        ResNet50 features), or "auto": the value at which the median sequence
-        has ``target_degree`` neighbours, since a fixed lambda only means
-        something for one feature scale and one W+ normalisation.
-    target_degree : used by lam="auto".
-    horizon : H of the walk T^H (paper: 3 on CORe50 and YCB, 5 on RGBD-Object).
-    plus_normalization : "count" (paper) or "fraction", see shared_cluster_counts.
-    minus_reduction : "sum" (paper) or "mean", see viewpoint_distance.
-    binary : keep only the graph's structure (the paper's binary-graph ablation).
-    """
-
-    n_global_clusters: int = 500
-    min_masks_per_cluster: float = 64.0
-    n_viewpoints: int = 5
-    lam: float | str = "auto"
-    target_degree: float = 8.0
-    horizon: int = 3
-    plus_normalization: str = "fraction"
-    minus_reduction: str = "mean"
-    binary: bool = False
+from services.grapher.params import GraphParams  # noqa: F401  (its home is params.py: no torch to import it)
 
 
 @dataclass

@@ -28,13 +28,17 @@ import logging
 import os
 import sys
 import time
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import zenoh
 
 from common.journal import Journal, JournalRecord
+from common.params import (KEEP, RESET, add_params, add_state_arguments, flags, param, params_from_args,
+                           parse_categories, positive_int, require_categories, resolve_saved_state,
+                           state_differences)
 from common.runtime import (LABEL_EVENTS_CACHE, MODEL_CACHE, SEQUENCES_CACHE, TRIPLETS_CACHE, Received, Service,
-                            add_service_arguments, default_state_dir)
+                            add_service_arguments, default_state_dir, run_service)
 from common.streams import SourceGaps
 from common.wire import (LabelsEvent, LabelTable, ModelVersion, ClosedSequence, TripletBatch, decode_model,
                          decode_sequence, encode_labels, encode_labels_event, encode_triplets)
@@ -47,51 +51,75 @@ from services.trainer.projection import embed
 log = logging.getLogger(__name__)
 
 
+@dataclass
+class GrapherOptions:
+    """The grapher service's own parameters (the graph's are GraphParams)."""
+
+    state_dir: str = param(default_factory=lambda: default_state_dir("grapher"), help="where the state is persisted")
+    categories: int | str = param(10, type=parse_categories, help="number of categories K (a positive integer; "
+                                                                   "'auto' is not available yet)")
+    refit_growth: float = param(0.25, help="refit the global clusters when the masks grew by this fraction")
+    triplets_per_batch: int = param(2000, type=positive_int, help="triplets per batch")
+    sample_every: int = param(20, type=positive_int, help="sample after this many new sequences")
+    sample_every_s: float = param(5.0, help="or after this many seconds if any sequence came")
+    settle_triplets: int = param(20000, help="triplets of the fresh batch on the settled graph (rws eval's "
+                                             "number of triplets per training run; 0: none)")
+    quiet_s: float = param(10.0, help="seconds without a new sequence after which the stream counts as quiet and "
+                                      "the graph as settled")
+    refresh_min_s: float = param(3.0, help="seconds between label refreshes")
+    kmeans_n_init: int = param(10, type=positive_int, help="k-means restarts for labels (as offline)")
+    snapshot_every_s: float = param(30.0, help="seconds between snapshots")
+    seed: int = param(0, help="seed of every k-means and walk (batch b uses seed + b)")
+
+
+# what the saved state holds besides GraphParams, and is compared with the flags on a restart
+SAVED_OPTIONS = ("refit_growth", "seed")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rws run grapher", description="Keep the sequence graph, sample random-walk "
                                 "triplets for the trainer and publish category labels.")
     add_service_arguments(p)
-    g = GraphParams()
-    p.add_argument("--state-dir", default=default_state_dir("grapher"), help="where the state is persisted")
-    p.add_argument("--categories", type=int, default=10, help="number of categories K (default 10)")
-    p.add_argument("--global-clusters", type=int, default=g.n_global_clusters,
-                   help=f"global k-means clusters behind W+ (default {g.n_global_clusters})")
-    p.add_argument("--horizon", type=int, default=g.horizon, help=f"random-walk horizon H (default {g.horizon})")
-    p.add_argument("--lam", default=g.lam, help="lambda of W = max(lam W+ - W-, 0), or 'auto' (default)")
-    p.add_argument("--refit-growth", type=float, default=0.25,
-                   help="refit the global clusters when the masks grew by this fraction (default 0.25)")
-    p.add_argument("--triplets-per-batch", type=int, default=2000, help="triplets per batch (default 2000)")
-    p.add_argument("--sample-every", type=int, default=20, help="sample after this many new sequences (default 20)")
-    p.add_argument("--sample-every-s", type=float, default=5.0,
-                   help="or after this many seconds if any sequence came (default 5)")
-    p.add_argument("--settle-triplets", type=int, default=20000,
-                   help="triplets of the fresh batch on the settled graph (default 20000, rws eval's number "
-                        "of triplets per training run; 0: none)")
-    p.add_argument("--quiet-s", type=float, default=10.0,
-                   help="seconds without a new sequence after which the stream counts as quiet and the graph "
-                        "as settled (default 10)")
-    p.add_argument("--refresh-min-s", type=float, default=3.0, help="seconds between label refreshes (default 3)")
-    p.add_argument("--kmeans-n-init", type=int, default=10, help="k-means restarts for labels (default 10, as offline)")
-    p.add_argument("--snapshot-every-s", type=float, default=30.0, help="seconds between snapshots (default 30)")
-    p.add_argument("--seed", type=int, default=0, help="seed of every k-means and walk (batch b uses seed + b)")
+    add_params(p, GrapherOptions)
+    add_state_arguments(p)
+    add_params(p.add_argument_group("graph"), GraphParams)
     return p
+
+
+def saved_graph_differences(graph: IncrementalGraph, args: argparse.Namespace):
+    """The parameters saved with ``graph`` that differ from the flags ``args``."""
+    saved = {**asdict(graph.params), "refit_growth": graph.refit_growth, "seed": graph.seed}
+    given = {**asdict(params_from_args(GraphParams, args)), **{k: getattr(args, k) for k in SAVED_OPTIONS}}
+    return state_differences(saved, given, {**flags(GraphParams), **flags(GrapherOptions, only=SAVED_OPTIONS)})
 
 
 class GrapherWiring:
     def __init__(self, service: Service, args: argparse.Namespace):
         self.service, self.args, self.keys = service, args, service.keys
+        require_categories(args.categories)
         os.makedirs(args.state_dir, exist_ok=True)
         self.state_path = os.path.join(args.state_dir, "graph.npz")
         self.model_path = os.path.join(args.state_dir, "model.bin")
-        lam = args.lam if args.lam == "auto" else float(args.lam)
-        params = GraphParams(n_global_clusters=args.global_clusters, horizon=args.horizon, lam=lam)
+        journal_path = os.path.join(args.state_dir, "journal.bin")
         extra: dict = {}
-        if os.path.exists(self.state_path):
-            self.graph, extra = IncrementalGraph.load(self.state_path)
+        self.graph = None
+        if os.path.exists(self.state_path) and not args.reset_state:
+            graph, extra = IncrementalGraph.load(self.state_path)
+            differences = saved_graph_differences(graph, args)
+            if resolve_saved_state(differences, keep=args.keep_state, what=self.state_path) == KEEP:
+                log.warning("--keep-state: resuming with the saved parameters, not the flags: %s",
+                            "; ".join(str(d) for d in differences))
+                args.refit_growth, args.seed = graph.refit_growth, graph.seed
+            self.graph = graph
             log.info("resumed %d sequences (%d masks) from %s", self.graph.n_sequences, self.graph.n_masks,
                      self.state_path)
-        else:
-            self.graph = IncrementalGraph(params, args.refit_growth, args.seed)
+        elif resolve_saved_state([], reset=args.reset_state) == RESET:
+            removed = [path for path in (self.state_path, journal_path, self.model_path) if os.path.exists(path)]
+            for path in removed:
+                os.remove(path)
+            log.warning("--reset-state: discarded the saved state (%s)", ", ".join(removed) or "there was none")
+        if self.graph is None:
+            self.graph = IncrementalGraph(params_from_args(GraphParams, args), args.refit_growth, args.seed)
         self.gaps = SourceGaps(extra.get("gaps"))
         self.extractor: str | None = extra.get("extractor")
         self.batches = int(extra.get("batches", 0))
@@ -106,7 +134,7 @@ class GrapherWiring:
         self.published: tuple[LabelTable, bytes] | None = None
         if self.graph.labels is not None:
             self._publish_table(extra.get("refreshed_at", time.time()), extra.get("labels_model_version", 0))
-        self.journal = Journal(os.path.join(args.state_dir, "journal.bin"))
+        self.journal = Journal(journal_path)
         replayed = 0
         for record in self.journal.replay():
             try:
@@ -307,11 +335,7 @@ class GrapherWiring:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    service = Service("grapher", args)
-    GrapherWiring(service, args)
-    service.run()
-    return 0
+    return run_service("grapher", build_parser, GrapherWiring, argv, uses_torch=True)
 
 
 if __name__ == "__main__":

@@ -33,12 +33,11 @@ from common.runtime import VIDEO_END_CACHE, Service, add_service_arguments
 from common.types import Frame, GroundTruth
 from common.wire import VideoEnd, append_trace, decode_tracks, encode_video_end
 from services.recorder.capture import Capture
+from services.recorder.datasets import dataset_names
 from services.recorder.pacing import Pacer, parse_rate
+from services.recorder.presets import preset_names
 
 log = logging.getLogger(__name__)
-
-DATASET_KINDS = ("core50", "rgbd-object", "ycb-video", "folder")
-PRESETS = ("turntable", "tabletop")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,12 +45,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_service_arguments(p)
     source = p.add_mutually_exclusive_group(required=True)
     source.add_argument("--recording", help="MCAP recording to stream (from rws synth or rws record)")
-    source.add_argument("--synth", choices=PRESETS, help="render the synthetic benchmark live and stream it")
-    source.add_argument("--dataset", choices=DATASET_KINDS, help="stream a data set in its published layout")
+    source.add_argument("--synth", choices=preset_names(), help="render the synthetic benchmark live and stream it")
+    source.add_argument("--dataset", choices=dataset_names(), help="stream a data set in its published layout")
     p.add_argument("--root", help="--dataset: the data set's folder")
     p.add_argument("--stride", type=int, default=1, help="--dataset: keep every n-th frame")
     p.add_argument("--seed", type=int, default=0, help="--synth: seed")
-    p.add_argument("--categories", type=int, help="--synth: number of categories")
+    p.add_argument("--rendered-categories", type=int, help="--synth: how many categories to render")
     p.add_argument("--instances", type=int, help="--synth: instances per category")
     p.add_argument("--scenes", type=int, help="--synth tabletop: number of videos")
     p.add_argument("--videos-per-instance", type=int, help="--synth turntable: videos of each instance")
@@ -82,7 +81,8 @@ def open_source(args: argparse.Namespace) -> tuple[Iterator[tuple[Frame, GroundT
         return iter_recording(args.recording), read_info(args.recording)
     if args.synth:
         from services.recorder.synth import category_names, iter_frames, preset_config
-        overrides = {k: v for k, v in {"n_categories": args.categories, "instances_per_category": args.instances,
+        overrides = {k: v for k, v in {"n_categories": args.rendered_categories,
+                                       "instances_per_category": args.instances,
                                        "n_scenes": args.scenes, "videos_per_instance": args.videos_per_instance,
                                        "frames_per_video": args.frames}.items() if v is not None}
         config = preset_config(args.synth, seed=args.seed, **overrides)

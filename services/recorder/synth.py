@@ -29,15 +29,12 @@ from tqdm import tqdm
 
 from common.recording import RecordingInfo, RecordingWriter
 from common.types import Frame, GroundTruth, Intrinsics
+from services.recorder.presets import PRESET_DEFAULTS as _PRESET_DEFAULTS, PRESETS  # the light registry
 from services.recorder.render import (Lighting, Surface, look_at, render_view, sense_color, sense_depth,
                                       transform)
 from services.recorder.shapes import (CATEGORY_NAMES, ObjectModel, Part, build_instance, build_table,
                                       build_turntable, build_wall)
 
-PRESETS = ("turntable", "tabletop")
-
-# What each preset changes from the SynthConfig defaults (which are the turntable's).
-_PRESET_DEFAULTS = {"turntable": {}, "tabletop": {"frames_per_video": 40}}
 _PRESET_CODES = {"turntable": 1, "tabletop": 2}
 _VIDEO_PREFIXES = {"turntable": "tt", "tabletop": "tb"}
 

@@ -40,6 +40,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from common.params import param
 from common.types import Frame, Segment
 from services.segmenter.geometry import (back_project, convex_components, depth_metres, pixel_adjacency,
                                          point_normals, remove_planes, supervoxels)
@@ -54,58 +55,54 @@ class SegmentationError(ValueError):
 class SegmenterParams:
     """Parameters of :func:`segment_frame`; defaults suit 320x240 tabletop frames at 0.5-1.5 m."""
 
-    min_depth_m: float = 0.2
-    """Depth readings nearer than this (m) are ignored (sensor dead zone)."""
-    max_depth_m: float = 2.0
-    """Depth readings farther than this (m) are ignored: far background, not objects."""
-    plane_distance_m: float = 0.01
-    """RANSAC inlier threshold (m); points must also be farther than this above a removed plane."""
-    plane_iterations: int = 200
-    """RANSAC iterations per plane."""
-    max_planes: int = 2
-    """Most support planes to remove: the table and a back wall."""
-    min_plane_fraction: float = 0.1
-    """A plane must hold at least this fraction of the valid points to be removed (a single object face holds less)."""
-    min_plane_extent_m: float = 0.5
-    """A plane holding fewer than min_plane_fraction of the points is still removed if its inliers span
-    more than this (m, bounding-box diagonal) and hold at least min_plane_extent_fraction of the points:
-    a wall strip at the image edge, larger than any object face."""
-    min_plane_extent_fraction: float = 0.01
-    """See min_plane_extent_m (fraction of the valid points)."""
-    max_plane_behind_fraction: float = 0.2
-    """A plane with more than this fraction of the other points behind it is an object's face, not a support
-    (a close-up or object-centred crop), and is kept (see geometry.remove_planes)."""
-    plane_sample_points: int = 2000
-    """RANSAC runs on an evenly strided subsample of about this many points (count)."""
-    voxel_m: float = 0.015
-    """Supervoxel (voxel-grid cell) edge length (m); also the radius of the point-normal estimate."""
-    normal_max_neighbours: int = 20
-    """Most neighbours (count) in each point's normal estimate."""
-    normal_bins: int = 3
-    """Supervoxel cells are split by normal direction into this many bins per normal component (count)."""
-    min_voxel_points: int = 4
-    """Normal-direction pieces of a cell with fewer points (count) join the cell's largest piece; a cell
-    still smaller has no reliable normal and its pixels are left to the watershed."""
-    depth_step_m: float = 0.02
-    """Neighbouring pixels farther apart in depth (m) are on different surfaces (an occlusion edge):
-    their supervoxels are not linked, and segments do not merge across such a boundary."""
-    convexity_tolerance: float = 0.1
-    """Neighbours i, j are joined when n_i . u > -tolerance and -n_j . u > -tolerance, u = unit(p_i - p_j)
-    (dimensionless cosine; 0 = coplanar)."""
-    watershed_band_px: int = 2
-    """Width (px) of the band along segment outlines that the colour watershed may reassign."""
-    max_hole_pixels: int = 400
-    """Holes of missing depth up to this area (px) are filled by the watershed; larger ones are background."""
-    merge_color_distance: float = 12.0
-    """Adjacent segments merge if their mean CIELAB colours differ by at most this (Delta E units)."""
-    merge_lightness_weight: float = 0.3
-    """Scale of the lightness difference in that distance (dimensionless): shading varies lightness."""
-    merge_min_boundary_px: int = 5
-    """Segments merge only if their shared watershed line is at least this long (px)."""
-    min_segment_pixels: int = 150
-    """Segments with fewer pixels (count) are dropped as noise."""
-    seed: int = 0
-    """Seed of the RANSAC plane search."""
+    min_depth_m: float = param(0.2, help="Depth readings nearer than this (m) are ignored (sensor dead zone).")
+    max_depth_m: float = param(2.0, help="Depth readings farther than this (m) are ignored: far background, "
+                                         "not objects.")
+    plane_distance_m: float = param(0.01, help="RANSAC inlier threshold (m); points must also be farther than "
+                                               "this above a removed plane.")
+    plane_iterations: int = param(200, help="RANSAC iterations per plane.")
+    max_planes: int = param(2, help="Most support planes to remove: the table and a back wall.")
+    min_plane_fraction: float = param(0.1, help="A plane must hold at least this fraction of the valid points "
+                                                "to be removed (a single object face holds less).")
+    min_plane_extent_m: float = param(0.5, help="A plane holding fewer than min_plane_fraction of the points "
+                                                "is still removed if its inliers span more than this (m, "
+                                                "bounding-box diagonal) and hold at least "
+                                                "min_plane_extent_fraction of the points: a wall strip at the "
+                                                "image edge, larger than any object face.")
+    min_plane_extent_fraction: float = param(0.01, help="See min_plane_extent_m (fraction of the valid "
+                                                        "points).")
+    max_plane_behind_fraction: float = param(0.2, help="A plane with more than this fraction of the other "
+                                                       "points behind it is an object's face, not a support "
+                                                       "(a close-up or object-centred crop), and is kept (see "
+                                                       "geometry.remove_planes).")
+    plane_sample_points: int = param(2000, help="RANSAC runs on an evenly strided subsample of about this "
+                                                "many points (count).")
+    voxel_m: float = param(0.015, help="Supervoxel (voxel-grid cell) edge length (m); also the radius of the "
+                                       "point-normal estimate.")
+    normal_max_neighbours: int = param(20, help="Most neighbours (count) in each point's normal estimate.")
+    normal_bins: int = param(3, help="Supervoxel cells are split by normal direction into this many bins per "
+                                     "normal component (count).")
+    min_voxel_points: int = param(4, help="Normal-direction pieces of a cell with fewer points (count) join "
+                                          "the cell's largest piece; a cell still smaller has no reliable "
+                                          "normal and its pixels are left to the watershed.")
+    depth_step_m: float = param(0.02, help="Neighbouring pixels farther apart in depth (m) are on different "
+                                           "surfaces (an occlusion edge): their supervoxels are not linked, "
+                                           "and segments do not merge across such a boundary.")
+    convexity_tolerance: float = param(0.1, help="Neighbours i, j are joined when n_i . u > -tolerance and "
+                                                 "-n_j . u > -tolerance, u = unit(p_i - p_j) (dimensionless "
+                                                 "cosine; 0 = coplanar).")
+    watershed_band_px: int = param(2, help="Width (px) of the band along segment outlines that the colour "
+                                           "watershed may reassign.")
+    max_hole_pixels: int = param(400, help="Holes of missing depth up to this area (px) are filled by the "
+                                           "watershed; larger ones are background.")
+    merge_color_distance: float = param(12.0, help="Adjacent segments merge if their mean CIELAB colours "
+                                                   "differ by at most this (Delta E units).")
+    merge_lightness_weight: float = param(0.3, help="Scale of the lightness difference in that distance "
+                                                    "(dimensionless): shading varies lightness.")
+    merge_min_boundary_px: int = param(5, help="Segments merge only if their shared watershed line is at "
+                                               "least this long (px).")
+    min_segment_pixels: int = param(150, help="Segments with fewer pixels (count) are dropped as noise.")
+    seed: int = param(0, help="Seed of the RANSAC plane search.")
 
 
 def _check_frame(frame: Frame) -> None:

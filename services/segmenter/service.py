@@ -13,27 +13,37 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import dataclass
 
-from common.runtime import SEGMENTS_CACHE, Received, Service, add_service_arguments
+from common.params import add_params, param, params_from_args, positive_int
+from common.runtime import SEGMENTS_CACHE, Received, Service, add_service_arguments, run_service
 from common.streams import FrameGaps
 from common.wire import append_trace, encode_segments, split_frame
 from services.segmenter.segment import SegmenterParams, segment_frame
 
 
+@dataclass(frozen=True)
+class SegmenterOptions:
+    """The segmenter service's own parameters (the segmentation's are SegmenterParams)."""
+
+    max_pending: int = param(4, type=positive_int,
+                             help="frames allowed to wait for the segmenter; more are dropped and counted")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rws run segmenter", description="Segment RGB-D frames into object masks.")
     add_service_arguments(p)
-    p.add_argument("--max-pending", type=int, default=4,
-                   help="frames allowed to wait for the segmenter; more are dropped and counted (default 4)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the RANSAC plane search")
+    add_params(p, SegmenterOptions)
+    add_params(p.add_argument_group("segmentation"), SegmenterParams)
     return p
 
 
 class SegmenterWiring:
-    def __init__(self, service: Service, params: SegmenterParams, max_pending: int):
-        self.service, self.params = service, params
+    def __init__(self, service: Service, args: argparse.Namespace):
+        self.service, self.params = service, params_from_args(SegmenterParams, args)
         self.gaps = FrameGaps()
-        service.subscribe("frames", service.keys.frame(), self.on_frame, reliable=False, max_pending=max_pending)
+        service.subscribe("frames", service.keys.frame(), self.on_frame, reliable=False,
+                          max_pending=params_from_args(SegmenterOptions, args).max_pending)
 
     def on_frame(self, received: Received) -> None:
         frame, packed_color = split_frame(received.payload)
@@ -49,11 +59,7 @@ class SegmenterWiring:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    service = Service("segmenter", args)
-    SegmenterWiring(service, SegmenterParams(seed=args.seed), args.max_pending)
-    service.run()
-    return 0
+    return run_service("segmenter", build_parser, SegmenterWiring, argv)
 
 
 if __name__ == "__main__":

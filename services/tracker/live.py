@@ -1,7 +1,8 @@
 """Tracking for the live pipeline: feature batches in, closed sequences with their features out.
 
-Wraps one :class:`IoUTracker` per video (the offline tracker, unchanged) and
-adds what a stream needs and a recording does not:
+Keeps one :class:`VideoTracks` per video (the offline experiment's glue around
+the IoU tracker, so masks become sequences the same way) and adds what a
+stream needs and a recording does not:
 
 - a camera shows one video at a time, so a frame of a new video on a camera
   closes that camera's previous video (as offline, where a new video id in
@@ -30,9 +31,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.params import param, positive_int
 from common.types import ClosedSequence, Sequence
 from common.wire import FeatureBatch
-from services.tracker.tracking import MIN_TRACK_LENGTH, IoUTracker
+from services.tracker.tracking import MIN_TRACK_LENGTH, VideoTracks
 
 
 @dataclass
@@ -41,11 +43,15 @@ class LiveTrackParams:
     idle_s: a video with no frame for this long is closed; end_grace_s: after the recorder's
     end-of-video, how long to wait for frames still on their way."""
 
-    min_iou: float = 0.3
-    max_gap: int = 1
-    min_sequence_length: int = MIN_TRACK_LENGTH
-    idle_s: float = 30.0
-    end_grace_s: float = 5.0
+    min_iou: float = param(0.3, help="box IoU to link masks of consecutive frames")
+    max_gap: int = param(1, help="frames a track may miss")
+    min_sequence_length: int = param(MIN_TRACK_LENGTH, type=positive_int,
+                                     help="tracks shorter than this many frames are dropped, as offline: with "
+                                          "automatic segmentation they are mostly flicker; a data set's own "
+                                          "per-object videos need only 2")
+    idle_s: float = param(30.0, flag="--idle", help="close a video after this many seconds without a frame")
+    end_grace_s: float = param(5.0, flag="--end-grace", help="after the recorder's end of a video, seconds to "
+                                                             "wait for its frames still on their way")
 
 
 @dataclass
@@ -53,7 +59,7 @@ class _Video:
     camera_id: str
     extractor: str
     dim: int
-    tracker: IoUTracker
+    tracks: VideoTracks       # its feature row is each mask's payload
     last_seen: float
     joined_late: bool
     last_index: int = -1
@@ -61,7 +67,6 @@ class _Video:
     end_index: int | None = None
     end_frames: int | None = None      # frames the recorder says it sent
     end_seen: float | None = None
-    features: dict[int, np.ndarray] = field(default_factory=dict)   # id(segment) -> feature row
 
 
 class LiveTracker:
@@ -74,8 +79,13 @@ class LiveTracker:
         self._ended: set[tuple[str, str]] = set()
         self._early_ends: dict[tuple[str, str], tuple[int, int, float]] = {}   # (last index, frames, when) of an
         # end-of-video that overtook the video's frames
-        self.dropped_short = 0
+        self._dropped_short_ended = 0   # short sequences dropped in videos that ended
         self.frames_lost = 0    # frames the recorder sent that never reached the tracker
+
+    @property
+    def dropped_short(self) -> int:
+        """Closed sequences dropped for being shorter than ``min_sequence_length``."""
+        return self._dropped_short_ended + sum(v.tracks.dropped_short for v in self._videos.values())
 
     @property
     def open_videos(self) -> int:
@@ -94,7 +104,8 @@ class LiveTracker:
         video = self._videos.get(key)
         if video is None:
             video = _Video(batch.camera_id, batch.extractor, batch.features.shape[1],
-                           IoUTracker(batch.video_id, self.params.min_iou, self.params.max_gap), now,
+                           VideoTracks(batch.video_id, self.params.min_iou, self.params.max_gap,
+                                       self.params.min_sequence_length), now,
                            joined_late=batch.index > 0)
             if key in self._early_ends:
                 video.end_index, video.end_frames, video.end_seen = self._early_ends.pop(key)
@@ -104,14 +115,12 @@ class LiveTracker:
             raise ValueError(f"frame {batch.index} of {batch.video_id!r} has {batch.extractor!r} features of "
                              f"dimension {batch.features.shape[1]}, the video so far {video.extractor!r} of {video.dim}")
         # raises ValueError for a frame at or before the last one, before changing anything
-        finished = video.tracker.update(batch.index, batch.segments)
+        finished = video.tracks.add(batch.index, batch.segments, list(batch.features))
         video.last_seen, video.last_index = now, batch.index
         video.frames_seen += 1
-        for segment, row in zip(batch.segments, batch.features):
-            video.features[id(segment)] = row
         closed += self._emit(video, finished)
         last_segment = {id(s.segments[-1]): self._public_id(video, s.sequence_id)
-                        for s in video.tracker.open_sequences()}
+                        for s in video.tracks.open_sequences()}
         track_ids = [last_segment.get(id(segment), "") for segment in batch.segments]
         if video.end_index is not None and batch.index >= video.end_index:
             closed += self._finish(key)
@@ -151,15 +160,13 @@ class LiveTracker:
         self._ended.add(key)
         if video.end_frames is not None:
             self.frames_lost += max(0, video.end_frames - video.frames_seen)
-        return self._emit(video, video.tracker.finish())
+        closed = self._emit(video, video.tracks.finish())
+        self._dropped_short_ended += video.tracks.dropped_short
+        return closed
 
-    def _emit(self, video: _Video, sequences: list[Sequence]) -> list[ClosedSequence]:
+    def _emit(self, video: _Video, sequences: list[tuple[Sequence, list]]) -> list[ClosedSequence]:
         out = []
-        for sequence in sequences:
-            rows = [video.features.pop(id(segment)) for segment in sequence.segments]
-            if len(sequence) < self.params.min_sequence_length:
-                self.dropped_short += 1
-                continue
+        for sequence, rows in sequences:
             sequence.sequence_id = self._public_id(video, sequence.sequence_id)
             out.append(ClosedSequence(video.camera_id, sequence, np.stack(rows).astype(np.float32), video.extractor))
         return out

@@ -12,7 +12,8 @@ import os
 import sys
 import time
 
-from common.runtime import SEQUENCES_CACHE, VIDEO_END_CACHE, Received, Service, add_service_arguments
+from common.params import add_params, params_from_args
+from common.runtime import SEQUENCES_CACHE, VIDEO_END_CACHE, Received, Service, add_service_arguments, run_service
 from common.streams import reason_of
 from common.types import ClosedSequence
 from common.wire import TrackUpdate, append_trace, decode_features, decode_video_end, encode_sequence, encode_tracks
@@ -23,20 +24,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rws run tracker", description="Link the masks of consecutive frames "
                                 "into sequences and publish each sequence when it closes.")
     add_service_arguments(p)
-    d = LiveTrackParams()
-    p.add_argument("--min-iou", type=float, default=d.min_iou, help=f"box IoU to link masks (default {d.min_iou})")
-    p.add_argument("--max-gap", type=int, default=d.max_gap, help=f"frames a track may miss (default {d.max_gap})")
-    p.add_argument("--min-sequence-length", type=int, default=d.min_sequence_length,
-                   help=f"shorter sequences are dropped, as offline (default {d.min_sequence_length})")
-    p.add_argument("--idle", type=float, default=d.idle_s,
-                   help=f"close a video after this many seconds without a frame (default {d.idle_s})")
+    add_params(p, LiveTrackParams)
     return p
 
 
 class TrackerWiring:
-    def __init__(self, service: Service, params: LiveTrackParams):
+    def __init__(self, service: Service, args: argparse.Namespace):
         self.service = service
-        self.tracker = LiveTracker(params, run_tag=f"{int(time.time())}{os.getpid()}")
+        self.tracker = LiveTracker(params_from_args(LiveTrackParams, args), run_tag=f"{int(time.time())}{os.getpid()}")
         # No history for features: replaying the last cached frames into a fresh
         # tracker would rebuild only the tail of a sequence. Recovery of samples
         # missed while running stays on.
@@ -78,11 +73,7 @@ class TrackerWiring:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    service = Service("tracker", args)
-    TrackerWiring(service, LiveTrackParams(args.min_iou, args.max_gap, args.min_sequence_length, args.idle))
-    service.run()
-    return 0
+    return run_service("tracker", build_parser, TrackerWiring, argv)
 
 
 if __name__ == "__main__":

@@ -5,14 +5,13 @@ Gamma is trained; the generic features Phi stay fixed.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 from torch import nn
 
 from common.validation import check_features
 from common.types import Triplets
+from services.trainer.params import TrainParams  # noqa: F401  (its home is params.py: no torch to import it)
 
 
 class Projection(nn.Module):
@@ -83,41 +82,6 @@ def triplet_loss(anchor: torch.Tensor, positive: torch.Tensor, negative: torch.T
                  margin: float = 10.0) -> torch.Tensor:
     """Standard triplet loss max(||a - p|| - ||a - n|| + margin, 0), per triplet."""
     return soft_triplet_loss(anchor, positive, negative, torch.ones(len(anchor)), margin)
-
-
-@dataclass
-class TrainParams:
-    """How Gamma is trained.
-
-    loss : "soft" (the paper's, margin alpha * conf) or "standard" (margin alpha).
-    alpha : margin hyper-parameter, in units of the standardised input (the
-        features are scaled to unit mean squared norm before Gamma, so alpha
-        relates to typical distances of about sqrt(2)); the paper's 10 was in
-        raw ResNet units.
-    lr, momentum, weight_decay : SGD settings (the paper: SGD, lr 0.01; 0.05
-        reaches the same loss in a fifth of the steps on our benchmark).
-    epochs, batch_size : passes over the given triplets and their batch size.
-        10 epochs: on the turntable benchmark (10 seeds) the soft loss holds its
-        accuracy from 5 to 15 epochs while the standard loss degrades (it keeps
-        pushing on the noisy triplets with a full margin), so 10 lets the
-        confidence show; 5 gave ties.
-    init : "pca" (start from the PCA projection, see Projection.init_pca) or
-        "random" (PyTorch's default initialisation, as in the paper).
-    hidden_dim, out_dim : 512 and 128 as in the paper.
-    seed : seeds initialisation and batch order.
-    """
-
-    loss: str = "soft"
-    alpha: float = 2.0
-    lr: float = 0.05
-    momentum: float = 0.9
-    weight_decay: float = 0.0
-    epochs: int = 10
-    batch_size: int = 256
-    init: str = "pca"
-    hidden_dim: int = 512
-    out_dim: int = 128
-    seed: int = 0
 
 
 def new_projection(features: np.ndarray, params: TrainParams) -> Projection:

@@ -20,10 +20,13 @@ import logging
 import os
 import sys
 import time
+from dataclasses import asdict, dataclass
 
 from common.journal import Journal, JournalRecord
+from common.params import (KEEP, RESET, add_params, add_state_arguments, flags, param, params_from_args,
+                           positive_int, resolve_saved_state, state_differences)
 from common.runtime import (MODEL_CACHE, SEQUENCES_CACHE, TRIPLETS_CACHE, Received, Service, add_service_arguments,
-                            default_state_dir)
+                            default_state_dir, run_service)
 from common.streams import SourceGaps
 from common.wire import TripletBatch, decode_sequence, decode_triplets, encode_model
 from services.trainer.live import CONTINUED_EPOCHS, LiveTrainer
@@ -32,23 +35,33 @@ from services.trainer.projection import TrainParams
 log = logging.getLogger(__name__)
 
 
+@dataclass
+class TrainerOptions:
+    """The trainer service's own parameters (training's are TrainParams)."""
+
+    state_dir: str = param(default_factory=lambda: default_state_dir("trainer"),
+                           help="checkpoint and feature journal")
+    epochs_per_batch: int = param(CONTINUED_EPOCHS, type=positive_int,
+                                  help="passes over each batch that continues training (--epochs is for a fresh "
+                                       "batch)")
+    pending_timeout_s: float = param(60.0, help="how long a batch waits for sequences it names")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rws run trainer", description="Train the projection Gamma on triplet "
                                 "batches and publish every new version.")
     add_service_arguments(p)
-    t = TrainParams()
-    p.add_argument("--state-dir", default=default_state_dir("trainer"), help="checkpoint and feature journal")
-    p.add_argument("--epochs", type=int, default=t.epochs,
-                   help=f"passes over a fresh batch, the one on the settled graph (default {t.epochs}, rws eval's)")
-    p.add_argument("--epochs-per-batch", type=int, default=CONTINUED_EPOCHS,
-                   help=f"passes over each batch that continues training (default {CONTINUED_EPOCHS})")
-    p.add_argument("--alpha", type=float, default=t.alpha, help=f"triplet margin (default {t.alpha})")
-    p.add_argument("--lr", type=float, default=t.lr, help=f"SGD learning rate (default {t.lr})")
-    p.add_argument("--loss", choices=["soft", "standard"], default=t.loss, help="soft (the paper's) or standard")
-    p.add_argument("--pending-timeout-s", type=float, default=60.0,
-                   help="how long a batch waits for sequences it names (default 60)")
-    p.add_argument("--seed", type=int, default=0, help="seed of initialisation and batch order")
+    add_params(p, TrainerOptions)
+    add_state_arguments(p)
+    add_params(p.add_argument_group("training"), TrainParams)
     return p
+
+
+def saved_training_differences(trainer: LiveTrainer, args: argparse.Namespace):
+    """The parameters saved in the loaded ``trainer``'s checkpoint that differ from the flags ``args``."""
+    saved = {**asdict(trainer.params), "epochs_per_batch": trainer.epochs_per_batch}
+    given = {**asdict(params_from_args(TrainParams, args)), "epochs_per_batch": args.epochs_per_batch}
+    return state_differences(saved, given, {**flags(TrainParams), **flags(TrainerOptions, only=["epochs_per_batch"])})
 
 
 class TrainerWiring:
@@ -56,13 +69,23 @@ class TrainerWiring:
         self.service, self.args, self.keys = service, args, service.keys
         os.makedirs(args.state_dir, exist_ok=True)
         self.checkpoint_path = os.path.join(args.state_dir, "checkpoint.pt")
-        self.trainer = LiveTrainer(TrainParams(loss=args.loss, alpha=args.alpha, lr=args.lr,
-                                               epochs=args.epochs, seed=args.seed), args.epochs_per_batch)
+        self.trainer = LiveTrainer(params_from_args(TrainParams, args), args.epochs_per_batch)
         extra: dict = {}
-        if os.path.exists(self.checkpoint_path):
+        if os.path.exists(self.checkpoint_path) and not args.reset_state:
             extra = self.trainer.load(self.checkpoint_path)
+            differences = saved_training_differences(self.trainer, args)
+            if resolve_saved_state(differences, keep=args.keep_state, what=self.checkpoint_path) == KEEP:
+                log.warning("--keep-state: resuming with the saved parameters, not the flags: %s",
+                            "; ".join(str(d) for d in differences))
             log.info("resumed model version %d after %d batches from %s", self.trainer.version,
                      self.trainer.trained_batches, self.checkpoint_path)
+        elif resolve_saved_state([], reset=args.reset_state) == RESET:
+            # the sequence journal is the feature store, which no parameter changes: it is kept
+            existed = os.path.exists(self.checkpoint_path)
+            if existed:
+                os.remove(self.checkpoint_path)
+            log.warning("--reset-state: %s", f"discarded the checkpoint {self.checkpoint_path}" if existed
+                        else "there was no checkpoint")
         self.batch_gaps = SourceGaps(extra.get("batch_gaps"))
         self.sequence_gaps = SourceGaps()   # rebuilt from the journal below
         self.pending: dict[str, tuple[TripletBatch, float]] = {}
@@ -141,11 +164,7 @@ class TrainerWiring:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    service = Service("trainer", args)
-    TrainerWiring(service, args)
-    service.run()
-    return 0
+    return run_service("trainer", build_parser, TrainerWiring, argv, uses_torch=True)
 
 
 if __name__ == "__main__":

@@ -139,3 +139,16 @@ def test_weighted_graph_beats_kmeans_end_to_end(tmp_path):
     scores, _, _ = run_methods(masks, 4, seeds=[0, 1], params=MethodParams(n_triplets=5000),
                                methods=["kmeans", "rws-weighted"])
     assert scores["rws-weighted"]["acc"]["mean"] > scores["kmeans"]["acc"]["mean"]
+
+
+def test_eval_categories_takes_a_positive_int_or_auto(tiny_recording, tmp_path, capsys):
+    from rws.cli import _eval_options, build_parser
+    assert _eval_options(build_parser().parse_args(["eval", "x.mcap", "--categories", "4"])).n_categories == 4
+    assert _eval_options(build_parser().parse_args(["eval", "x.mcap", "--categories", "auto"])).n_categories == "auto"
+    assert _eval_options(build_parser().parse_args(["eval", "x.mcap"])).n_categories is None
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["eval", "x.mcap", "--categories", "0"])
+    capsys.readouterr()
+    # K estimation is not there yet: "auto" stops with a clear message before any work
+    assert main(["eval", tiny_recording, "--categories", "auto", "--quiet", "--no-cache"]) == 2
+    assert "categories=auto is not available yet" in capsys.readouterr().err

@@ -31,7 +31,12 @@ DATASETS: dict[str, type[DatasetSource]] = {
     "folder": FolderSource,
 }
 
-__all__ = ["DATASETS", "DatasetError", "DatasetSource", "open_dataset"]
+__all__ = ["DATASETS", "DatasetError", "DatasetSource", "dataset_names", "open_dataset"]
+
+
+def dataset_names() -> list[str]:
+    """The layouts :func:`open_dataset` reads (the choices of every --dataset flag)."""
+    return list(DATASETS)
 
 
 def open_dataset(kind: str, root: str, stride: int = 1, max_frames: int | None = None,

@@ -1,0 +1,39 @@
+"""The graph's parameters, in a module of their own: the flags of rws eval, rws up and the grapher read them
+without importing torch (services.grapher.graph does)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from common.params import param, parse_lam, positive_int
+
+PLUS_NORMALIZATIONS = ("count", "fraction")      # see graph.shared_cluster_counts
+MINUS_REDUCTIONS = ("sum", "mean")               # see graph.viewpoint_distance
+
+
+@dataclass
+class GraphParams:
+    """Parameters of the similarity graph and its random walk (each field's help says what it means)."""
+
+    n_global_clusters: int = param(500, flag="--global-clusters", type=positive_int,
+                                   help="k of the global k-means behind W+ (paper: 500)")
+    min_masks_per_cluster: float = param(64.0, help="k is capped at n_masks / this, so that a global cluster can "
+                                         "hold the same viewpoint of an object in several sequences (the paper's "
+                                         "500 clusters over CORe50's ~165,000 frames hold hundreds each); with k "
+                                         "near n_masks every mask is alone and W+ is empty")
+    n_viewpoints: int = param(5, flag="--viewpoints", type=positive_int,
+                              help="viewpoint centroids per sequence behind W- (paper: 5)")
+    lam: float | str = param("auto", type=parse_lam,
+                             help="lambda in W = max(lambda W+ - W-, 0) (paper: 0.1 on CORe50 with ResNet50 "
+                                  "features), or 'auto': the value at which the median sequence has "
+                                  "--target-degree neighbours, since a fixed lambda only means something for one "
+                                  "feature scale and one W+ normalisation")
+    target_degree: float = param(8.0, help="neighbours of the median sequence that lam='auto' aims at")
+    horizon: int = param(3, type=positive_int,
+                         help="H of the random walk T^H (paper: 3 on CORe50 and YCB, 5 on RGBD-Object)")
+    plus_normalization: str = param("fraction", choices=PLUS_NORMALIZATIONS,
+                                    help="W+ as the raw 'count' of cross pairs sharing a cluster (paper) or their "
+                                         "'fraction', see shared_cluster_counts")
+    minus_reduction: str = param("mean", choices=MINUS_REDUCTIONS,
+                                 help="W- as the 'sum' (paper) or the 'mean' of the matched viewpoint distances, "
+                                      "see viewpoint_distance")
+    binary: bool = param(False, help="keep only the graph's structure (the paper's binary-graph ablation)")
