@@ -42,6 +42,7 @@ from rws.live_eval import live_scores, mask_categories
 from common.recording import RecordingWriter, iter_recording, read_info
 from common.wire import decode_sequence, decode_tracks, read_trace
 from common.zenoh_session import client_arguments, open_client
+from services.featurizer.extractors import extractor_names
 from services.recorder.synth import default_recording
 
 STAGES = ("recorder", "segmenter", "featurizer", "tracker")
@@ -227,7 +228,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--recording", help="default: the default tabletop recording (generated once)")
     parser.add_argument("--frames", type=int, default=400, help="frames from the start of the recording (default 400)")
-    parser.add_argument("--extractor", choices=["efficientnet-lite0", "hog-color"], default="efficientnet-lite0")
+    parser.add_argument("--extractor", choices=extractor_names(), default="efficientnet-lite0")
     parser.add_argument("--featurizer-threads", type=int, default=1,
                         help="torch threads of the featurizer, alone and in the pipeline (default 1: with 2 on a "
                              "busy 2-core machine the CNN ran 10x slower, threads waiting for each other)")
