@@ -14,7 +14,9 @@ from dataclasses import dataclass, field
 import msgpack
 import numpy as np
 
-from common.codec import MessageError, decode, encode, pack_array, require, unpack_array
+from common.codec import (BAD_ARRAY, BAD_FIELD, INCONSISTENT, MAX_INDEX, NON_FINITE, OUT_OF_RANGE, MessageError,
+                          decode, encode, pack_array, require, require_count, require_index, require_int,
+                          unpack_array)
 from common.messages import decode_frame
 from common.types import ClosedSequence, Frame, Segment, Sequence
 
@@ -43,7 +45,7 @@ def _str_list(m: dict, key: str, schema: str) -> list[str]:
 def _finite(array: np.ndarray, name: str) -> np.ndarray:
     if np.issubdtype(array.dtype, np.floating) and not np.all(np.isfinite(array)):
         bad = int((~np.isfinite(array)).sum())
-        raise MessageError(f"{name}: {bad} values are NaN or infinite")
+        raise MessageError(f"{name}: {bad} values are NaN or infinite", NON_FINITE)
     return array
 
 
@@ -78,7 +80,8 @@ def encode_video_end(end: VideoEnd) -> bytes:
 def decode_video_end(payload: bytes) -> VideoEnd:
     m = decode(payload, VIDEO_END_SCHEMA)
     return VideoEnd(require(m, "camera_id", str, VIDEO_END_SCHEMA), require(m, "video_id", str, VIDEO_END_SCHEMA),
-                    require(m, "last_index", int, VIDEO_END_SCHEMA), require(m, "n_frames", int, VIDEO_END_SCHEMA))
+                    require_index(m, "last_index", VIDEO_END_SCHEMA),
+                    require_int(m, "n_frames", VIDEO_END_SCHEMA, 0, MAX_INDEX + 1))
 
 
 # ------------------------------------------------------------------ segments (masks of one frame)
@@ -94,24 +97,25 @@ def _unpack_segments(m: dict, video_id: str, frame_indices: np.ndarray, schema: 
     masks = require(m, "masks", list, schema)
     if boxes.shape[1] != 4 or len(masks) != len(boxes) or len(frame_indices) != len(boxes):
         raise MessageError(f"{schema}: {len(boxes)} boxes of width {boxes.shape[1]}, {len(masks)} masks and "
-                           f"{len(frame_indices)} frame indices do not match")
+                           f"{len(frame_indices)} frame indices do not match", INCONSISTENT)
     segments = []
     for i, (box, packed) in enumerate(zip(boxes.tolist(), masks)):
         x0, y0, x1, y1 = box
         if not (0 <= x0 < x1 and 0 <= y0 < y1):
-            raise MessageError(f"{schema}.boxes[{i}]: {box} is empty or negative")
+            raise MessageError(f"{schema}.boxes[{i}]: {box} is empty or negative", OUT_OF_RANGE)
         if image_shape is not None and (x1 > image_shape[1] or y1 > image_shape[0]):
-            raise MessageError(f"{schema}.boxes[{i}]: {box} leaves the {image_shape[1]}x{image_shape[0]} image")
+            raise MessageError(f"{schema}.boxes[{i}]: {box} leaves the {image_shape[1]}x{image_shape[0]} image",
+                               OUT_OF_RANGE)
         mask = unpack_array(packed, f"{schema}.masks[{i}]", expect_ndim=2, expect_dtype="bool")
         if mask.shape != (y1 - y0, x1 - x0):
-            raise MessageError(f"{schema}.masks[{i}]: shape {mask.shape} does not match box {box}")
+            raise MessageError(f"{schema}.masks[{i}]: shape {mask.shape} does not match box {box}", INCONSISTENT)
         segments.append(Segment(video_id, int(frame_indices[i]), (x0, y0, x1, y1), np.array(mask)))
     return segments
 
 
 def _frame_header(m: dict, schema: str) -> tuple[str, str, int, int]:
     return (require(m, "camera_id", str, schema), require(m, "video_id", str, schema),
-            require(m, "index", int, schema), require(m, "timestamp_ns", int, schema))
+            require_index(m, "index", schema), require_int(m, "timestamp_ns", schema, -2 ** 63, 2 ** 63))
 
 
 @dataclass
@@ -137,7 +141,7 @@ def decode_segments(payload: bytes) -> SegmentsMessage:
     camera_id, video_id, index, timestamp_ns = _frame_header(m, SEGMENTS_SCHEMA)
     color = unpack_array(m.get("color"), f"{SEGMENTS_SCHEMA}.color", expect_ndim=3, expect_dtype="uint8")
     if color.shape[2] != 3:
-        raise MessageError(f"{SEGMENTS_SCHEMA}.color: expected (H, W, 3), got {color.shape}")
+        raise MessageError(f"{SEGMENTS_SCHEMA}.color: expected (H, W, 3), got {color.shape}", BAD_ARRAY)
     n = len(require(m, "masks", list, SEGMENTS_SCHEMA))
     segments = _unpack_segments(m, video_id, np.full(n, index), SEGMENTS_SCHEMA, color.shape[:2])
     return SegmentsMessage(camera_id, video_id, index, timestamp_ns, np.array(color), segments)
@@ -148,7 +152,8 @@ def decode_segments(payload: bytes) -> SegmentsMessage:
 def _features(m: dict, n: int, schema: str) -> np.ndarray:
     features = unpack_array(m.get("features"), f"{schema}.features", expect_ndim=2, expect_dtype="float32")
     if features.shape[0] != n or (n > 0 and features.shape[1] == 0):
-        raise MessageError(f"{schema}.features: shape {features.shape} does not give one row per mask ({n})")
+        raise MessageError(f"{schema}.features: shape {features.shape} does not give one row per mask ({n})",
+                           INCONSISTENT)
     return np.array(_finite(features, f"{schema}.features"))
 
 
@@ -204,8 +209,8 @@ def encode_tracks(update: TrackUpdate) -> bytes:
 def decode_tracks(payload: bytes) -> TrackUpdate:
     m = decode(payload, TRACKS_SCHEMA)
     return TrackUpdate(require(m, "camera_id", str, TRACKS_SCHEMA), require(m, "video_id", str, TRACKS_SCHEMA),
-                       require(m, "index", int, TRACKS_SCHEMA), _str_list(m, "track_ids", TRACKS_SCHEMA),
-                       _str_list(m, "closed", TRACKS_SCHEMA), require(m, "open_tracks", int, TRACKS_SCHEMA))
+                       require_index(m, "index", TRACKS_SCHEMA), _str_list(m, "track_ids", TRACKS_SCHEMA),
+                       _str_list(m, "closed", TRACKS_SCHEMA), require_count(m, "open_tracks", TRACKS_SCHEMA))
 
 
 # ------------------------------------------------------------------ closed sequences
@@ -227,7 +232,9 @@ def decode_sequence(payload: bytes) -> ClosedSequence:
     frames = unpack_array(m.get("frame_index"), f"{SEQUENCE_SCHEMA}.frame_index", expect_ndim=1,
                           expect_dtype="int64")
     if len(frames) == 0:
-        raise MessageError(f"{SEQUENCE_SCHEMA}: sequence {sequence_id!r} has no masks")
+        raise MessageError(f"{SEQUENCE_SCHEMA}: sequence {sequence_id[:60]!r} has no masks", BAD_ARRAY)
+    if frames.min() < 0 or frames.max() >= MAX_INDEX:
+        raise MessageError(f"{SEQUENCE_SCHEMA}.frame_index: frame indices must lie in [0, {MAX_INDEX})", OUT_OF_RANGE)
     segments = _unpack_segments(m, video_id, frames, SEQUENCE_SCHEMA)
     return ClosedSequence(camera_id, Sequence(sequence_id, video_id, segments),
                            _features(m, len(segments), SEQUENCE_SCHEMA), require(m, "extractor", str, SEQUENCE_SCHEMA))
@@ -275,23 +282,25 @@ def decode_triplets(payload: bytes) -> TripletBatch:
     for k in ("anchor", "positive", "negative"):
         a = unpack_array(m.get(k), f"{TRIPLETS_SCHEMA}.{k}", expect_ndim=2, expect_dtype="int64")
         if a.shape[1] != 2:
-            raise MessageError(f"{TRIPLETS_SCHEMA}.{k}: expected (m, 2) rows of [sequence, offset], got {a.shape}")
+            raise MessageError(f"{TRIPLETS_SCHEMA}.{k}: expected (m, 2) rows of [sequence, offset], got {a.shape}",
+                               BAD_ARRAY)
         if len(a) and (a[:, 0].min() < 0 or a[:, 0].max() >= len(ids) or a[:, 1].min() < 0):
             raise MessageError(f"{TRIPLETS_SCHEMA}.{k}: sequence index outside the {len(ids)} listed, "
-                               "or a negative mask offset")
+                               "or a negative mask offset", OUT_OF_RANGE)
         parts[k] = np.array(a)
     confidence = _finite(unpack_array(m.get("confidence"), f"{TRIPLETS_SCHEMA}.confidence", expect_ndim=1,
                                       expect_dtype="float32"), f"{TRIPLETS_SCHEMA}.confidence")
     lengths = {len(parts["anchor"]), len(parts["positive"]), len(parts["negative"]), len(confidence)}
     if len(lengths) != 1:
-        raise MessageError(f"{TRIPLETS_SCHEMA}: anchor, positive, negative and confidence differ in length")
+        raise MessageError(f"{TRIPLETS_SCHEMA}: anchor, positive, negative and confidence differ in length",
+                           INCONSISTENT)
     if len(confidence) and (confidence.min() < 0 or confidence.max() > 1):
-        raise MessageError(f"{TRIPLETS_SCHEMA}.confidence: values must lie in [0, 1]")
+        raise MessageError(f"{TRIPLETS_SCHEMA}.confidence: values must lie in [0, 1]", OUT_OF_RANGE)
     fresh = m.get("fresh", False)
     if not isinstance(fresh, bool):
-        raise MessageError(f"{TRIPLETS_SCHEMA}.fresh: expected a boolean, got {type(fresh).__name__}")
+        raise MessageError(f"{TRIPLETS_SCHEMA}.fresh: expected a boolean, got {type(fresh).__name__}", BAD_FIELD)
     return TripletBatch(require(m, "batch_id", str, TRIPLETS_SCHEMA), require(m, "seed", int, TRIPLETS_SCHEMA),
-                        require(m, "graph_sequences", int, TRIPLETS_SCHEMA), ids, parts["anchor"],
+                        require_count(m, "graph_sequences", TRIPLETS_SCHEMA), ids, parts["anchor"],
                         parts["positive"], parts["negative"], np.array(confidence), fresh)
 
 
@@ -330,20 +339,20 @@ def decode_model(payload: bytes) -> ModelVersion:
     m = decode(payload, MODEL_SCHEMA)
     dims = [require(m, k, int, MODEL_SCHEMA) for k in ("in_dim", "hidden_dim", "out_dim")]
     if min(dims) < 1:
-        raise MessageError(f"{MODEL_SCHEMA}: dimensions must be positive, got {dims}")
+        raise MessageError(f"{MODEL_SCHEMA}: dimensions must be positive, got {dims}", OUT_OF_RANGE)
     packed = require(m, "state", dict, MODEL_SCHEMA)
     state = {}
     for name, shape in _model_shapes(*dims).items():
         array = unpack_array(packed.get(name), f"{MODEL_SCHEMA}.state.{name}", expect_dtype="float32")
         if array.shape != shape:
-            raise MessageError(f"{MODEL_SCHEMA}.state.{name}: shape {array.shape}, expected {shape}")
+            raise MessageError(f"{MODEL_SCHEMA}.state.{name}: shape {array.shape}, expected {shape}", BAD_ARRAY)
         state[name] = np.array(_finite(array, f"{MODEL_SCHEMA}.state.{name}"))
     if not state["scale"] > 0:
-        raise MessageError(f"{MODEL_SCHEMA}.state.scale must be positive")
+        raise MessageError(f"{MODEL_SCHEMA}.state.scale must be positive", OUT_OF_RANGE)
     loss = require(m, "loss", float, MODEL_SCHEMA)
     return ModelVersion(require(m, "model_version", int, MODEL_SCHEMA), *dims, state,
-                        require(m, "trained_batches", int, MODEL_SCHEMA),
-                        require(m, "trained_triplets", int, MODEL_SCHEMA), loss,
+                        require_count(m, "trained_batches", MODEL_SCHEMA),
+                        require_count(m, "trained_triplets", MODEL_SCHEMA), loss,
                         require(m, "created_at", float, MODEL_SCHEMA))
 
 
@@ -406,18 +415,21 @@ def decode_labels(payload: bytes) -> LabelTable:
     counts = unpack_array(m.get("mask_counts"), f"{LABELS_SCHEMA}.mask_counts", expect_ndim=1,
                           expect_dtype="int64")
     if not len(ids) == len(cameras) == len(videos) == len(labels) == len(counts):
-        raise MessageError(f"{LABELS_SCHEMA}: the per-sequence fields differ in length")
+        raise MessageError(f"{LABELS_SCHEMA}: the per-sequence fields differ in length", INCONSISTENT)
+    # at most one mask per frame of a video, so the sum over any table fits an int64
+    if len(counts) and (counts.min() < 0 or counts.max() > MAX_INDEX):
+        raise MessageError(f"{LABELS_SCHEMA}.mask_counts: counts must lie in [0, {MAX_INDEX}]", OUT_OF_RANGE)
     mask_labels = None
     if m.get("mask_labels") is not None:
         mask_labels = unpack_array(m["mask_labels"], f"{LABELS_SCHEMA}.mask_labels", expect_ndim=1,
                                    expect_dtype="int64")
         if len(mask_labels) != int(counts.sum()):
             raise MessageError(f"{LABELS_SCHEMA}.mask_labels: {len(mask_labels)} labels for "
-                               f"{int(counts.sum())} masks")
+                               f"{int(counts.sum())} masks", INCONSISTENT)
     return LabelTable(require(m, "model_version", int, LABELS_SCHEMA), require(m, "refreshed_at", float, LABELS_SCHEMA),
-                      require(m, "n_categories", int, LABELS_SCHEMA), ids, cameras, videos, np.array(labels),
+                      require_count(m, "n_categories", LABELS_SCHEMA), ids, cameras, videos, np.array(labels),
                       np.array(counts), None if mask_labels is None else np.array(mask_labels),
-                      require(m, "n_total", int, LABELS_SCHEMA))
+                      require_count(m, "n_total", LABELS_SCHEMA))
 
 
 @dataclass
@@ -442,12 +454,14 @@ def encode_labels_event(event: LabelsEvent) -> bytes:
 def decode_labels_event(payload: bytes) -> LabelsEvent:
     m = decode(payload, LABELS_EVENT_SCHEMA)
     sizes = require(m, "category_sizes", list, LABELS_EVENT_SCHEMA)
-    if not all(isinstance(c, int) for c in sizes):
-        raise MessageError(f"{LABELS_EVENT_SCHEMA}: category_sizes must be integers")
+    if not all(isinstance(c, int) and not isinstance(c, bool) for c in sizes):
+        raise MessageError(f"{LABELS_EVENT_SCHEMA}: category_sizes must be integers", BAD_FIELD)
+    if any(c < 0 for c in sizes):
+        raise MessageError(f"{LABELS_EVENT_SCHEMA}: category_sizes must be counts (>= 0)", OUT_OF_RANGE)
     return LabelsEvent(require(m, "model_version", int, LABELS_EVENT_SCHEMA),
                        require(m, "refreshed_at", float, LABELS_EVENT_SCHEMA),
-                       require(m, "n_sequences", int, LABELS_EVENT_SCHEMA),
-                       require(m, "n_categories", int, LABELS_EVENT_SCHEMA), sizes)
+                       require_count(m, "n_sequences", LABELS_EVENT_SCHEMA),
+                       require_count(m, "n_categories", LABELS_EVENT_SCHEMA), sizes)
 
 
 # ------------------------------------------------------------------ service status

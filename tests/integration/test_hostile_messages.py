@@ -99,8 +99,10 @@ def test_malformed_payloads_are_counted_and_every_service_keeps_working(pipeline
     assert set(SERVICES) <= pipeline.alive() and pipeline.processes.exited() == []
     status = pipeline.status()
     reasons = " ".join(r for st in status.values() for stream in st["rejected"].values() for r in stream)
-    for expected in ("not valid msgpack", "unsupported schema version", "NaN", "does not match box"):
-        assert expected in reasons, reasons
+    for expected in ("malformed msgpack", "wrong version", "non-finite values", "inconsistent fields"):
+        assert expected in reasons, reasons       # counted by category (common.codec.REASONS) ...
+    recent = " ".join(r for st in status.values() for r in st["recent_rejects"])
+    assert "does not match box" in recent, recent  # ... the last few full messages kept beside the counts
 
     # the recorder takes track updates (its pacing); malformed ones must not stop the stream
     recording = tiny_recording(tmp_path / "tiny.mcap", scenes=4)
