@@ -92,17 +92,20 @@ def default_instance() -> str:
     return re.sub(r"[^A-Za-z0-9_.\-]", "_", f"{socket.gethostname()}-{os.getpid()}")
 
 
-def add_service_arguments(parser: argparse.ArgumentParser) -> None:
+def add_service_arguments(parser: argparse.ArgumentParser, cpu: bool = True) -> None:
+    """The flags every service takes: Zenoh's, --instance, -v and (with ``cpu``) --threads and --nice."""
     add_zenoh_arguments(parser)
     parser.add_argument("--instance", default=None, help="instance name in health and status keys "
                         "(default: host-pid)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
+    if not cpu:     # a process that computes nothing (rws record) has no threads to limit
+        return
     parser.add_argument("--threads", type=int, default=1,
                         help="CPU threads for torch and BLAS in this process (default 1: a pipeline "
                              "runs several processes side by side)")
     parser.add_argument("--nice", type=int, default=0,
                         help="lower this process's CPU priority by this much (default 0); `rws up` gives the "
                              "grapher and trainer 10 so learning yields the CPU to the per-frame stages")
-    parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages")
 
 
 def limit_threads(n: int, uses_torch: bool = False) -> None:

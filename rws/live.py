@@ -57,31 +57,43 @@ def _cli_session(args):
 
 # ---------------------------------------------------------------- rws run
 
+# what `rws run` starts (`rws record` is its own command, though the harness starts it like a service)
+RUNNABLE = tuple(name for name in SERVICE_MODULES if name != "record")
+
+
 def add_run_parser(sub) -> None:
-    p = sub.add_parser("run", help="run one service process (router, recorder, segmenter, featurizer, tracker, "
-                       "grapher, trainer)", add_help=False,
-                       description="Run one service; `rws run <service> --help` lists its flags.")
-    p.add_argument("service", choices=sorted(SERVICE_MODULES))
+    # no automatic --help: `rws run SERVICE --help` must reach the service's own parser
+    p = sub.add_parser("run", help=f"run one service process ({', '.join(RUNNABLE)})", add_help=False,
+                       description="Run one service as its own process; `rws run SERVICE --help` lists its flags.")
+    p.add_argument("-h", "--help", action="store_true", help="show this help and exit")
+    p.add_argument("service", nargs="?", choices=RUNNABLE, help="the service to run")
     p.add_argument("args", nargs=argparse.REMAINDER, help="the service's own flags")
+    p.set_defaults(run_parser=p)
 
 
 def cmd_run(args) -> int:
     import importlib
+    if args.service is None:
+        args.run_parser.print_help()
+        return 0 if args.help else 2
     return importlib.import_module(SERVICE_MODULES[args.service]).main(args.args)
 
 
 # ---------------------------------------------------------------- rws record
 
 def add_record_parser(sub) -> None:
+    # its flags are services.recorder.record's; this parser only adds the local router as the default peer
     p = sub.add_parser("record", help="record key expressions of a running pipeline into an MCAP file",
-                       add_help=False, description="`rws record OUT.mcap [--key KEYEXPR] [--duration S]`; "
-                       "`rws record x --help` lists every flag.")
-    p.add_argument("out", help="MCAP file to write")
+                       add_help=False, description="`rws record OUT.mcap [--key KEYEXPR] [--duration S]`")
+    p.add_argument("-h", "--help", action="store_true", help="show every flag and exit")
+    p.add_argument("out", nargs="?", help="MCAP file to write")
     p.add_argument("args", nargs=argparse.REMAINDER, help="--key, --duration and the Zenoh flags")
 
 
 def cmd_record(args) -> int:
     from services.recorder.record import main as record_main
+    if args.help or args.out is None:
+        return record_main(["--help"] if args.help else [])
     rest = list(args.args)
     if "--connect" not in rest and "-e" not in rest and "--config" not in rest and "-c" not in rest:
         rest += ["--mode", "client", "--connect", LOCAL_ROUTER, "--no-multicast-scouting"]

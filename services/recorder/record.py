@@ -17,7 +17,7 @@ from services.recorder.capture import Capture
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rws record", description="Record whatever arrives on key expressions "
                                 "into an MCAP file (frames as an ordinary recording, other keys as topics).")
-    add_service_arguments(p)
+    add_service_arguments(p, cpu=False)
     p.add_argument("out", help="MCAP file to write")
     p.add_argument("--key", action="append", default=[],
                    help="key expression to record (repeatable; default: every data stream, <ns>/**)")
