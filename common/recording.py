@@ -79,6 +79,23 @@ class RecordingWriter:
         self.close()
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"     # every complete MCAP file starts and ends with it
+
+
+def _damage(path: str | os.PathLike, exc: Exception) -> str:
+    """What is wrong with a file the MCAP reader failed on, in words: truncated, or corrupt."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, os.path.getsize(path) - len(MCAP_MAGIC)))
+            complete = f.read() == MCAP_MAGIC
+    except OSError:
+        complete = True
+    if not complete:
+        return (f"the file is truncated: it stops after {os.path.getsize(path):,} bytes without MCAP's end "
+                "marker (was the recording cut off while it was written?)")
+    return f"the file is corrupt ({exc})"
+
+
 def _open(path: str | os.PathLike):
     if not os.path.exists(path):
         raise RecordingError(f"{path}: no such recording")
@@ -102,7 +119,7 @@ def read_info(path: str | os.PathLike) -> RecordingInfo:
                 names = json.loads(attributes.pop("category_names", "[]"))
                 return RecordingInfo(list(names), attributes)
     except (McapError, ValueError, OSError) as exc:
-        raise RecordingError(f"{path}: corrupt metadata ({exc})") from None
+        raise RecordingError(f"{path}: cannot read its metadata: {_damage(path, exc)}") from None
     finally:
         f.close()
     return RecordingInfo()
@@ -159,7 +176,7 @@ def iter_recording(path: str | os.PathLike, with_ground_truth: bool = True,
                 else:
                     stats.reject("ground truth without its frame")
         except (McapError, ValueError, OSError, EOFError) as exc:
-            raise RecordingError(f"{path}: recording is corrupt after {stats.frames} frames ({exc})") from None
+            raise RecordingError(f"{path}: unreadable after {stats.frames} frames: {_damage(path, exc)}") from None
         if pending is not None:
             stats.frames += 1
             yield pending, None

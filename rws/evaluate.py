@@ -243,8 +243,13 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     flush_features(force=True)
     flush_quality()
     if not rows:
-        raise NoMasksError(f"no usable masks in {n_frames} frames ({segmentation} segmentation)"
-                           + (f"; skipped: {dict(skipped)}" if skipped else ""))
+        reasons = "; ".join(f"{n} {reason}" for reason, n in skipped.items())
+        hint = ""
+        if skipped.get(f"sequences shorter than {shortest} frames") and len(skipped) == 1:
+            hint = (f": every tracked sequence had fewer than {shortest} frames (a video of one frame makes no "
+                    "sequence; see --min-sequence-length)")
+        raise NoMasksError(f"no usable mask sequence in {n_frames} frames with {segmentation} segmentation"
+                           + (hint or (f" (skipped: {reasons})" if reasons else "")))
     table = np.array(rows, dtype=np.int64)
     return MaskSet(np.concatenate(features).astype(np.float32), table[:, 0], table[:, 1], table[:, 2],
                    table[:, 3], table[:, 4], np.stack(thumbnails), sequence_ids, video_ids, dict(skipped),

@@ -143,7 +143,8 @@ def evaluate_source(source: Source, options: EvalOptions, json_path: str | None 
                           else next(iter(first_labels.values())), paths[1])
             pictures[segmentation] = paths
     if not results["modes"]:
-        raise ValueError(f"{source.name}: nothing to evaluate ({results.get('modes_skipped')})")
+        why = "; ".join(f"{mode}: {reason}" for mode, reason in results.get("modes_skipped", {}).items())
+        raise ValueError(f"{source.name}: nothing to evaluate. {why}")
     if report_dir is not None:
         bars = os.path.join(report_dir, "accuracy.png")
         draw_accuracy_bars(results, bars)

@@ -211,6 +211,15 @@ def service_status(session, keys: Keys, timeout: float) -> dict[tuple[str, str],
     return out
 
 
+def format_info(key: str, value) -> str:
+    """A status figure as a person reads it: times of day for ``*_at`` stamps, '-' for a value not there yet."""
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "-"
+    if key.endswith("_at") and isinstance(value, (int, float)):
+        return time.strftime("%H:%M:%S", time.localtime(value))
+    return f"{value:.3g}" if isinstance(value, float) else str(value)
+
+
 def _total(counts: dict) -> int:
     return sum(v if isinstance(v, int) else sum(v.values()) for v in counts.values())
 
@@ -235,7 +244,7 @@ def cmd_status(args) -> int:
         if st is None:
             print(f"{service:11s} {instance:24s} (alive, no status answer)")
             continue
-        info = ", ".join(f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in st["info"].items())
+        info = ", ".join(f"{k}={format_info(k, v)}" for k, v in st["info"].items())
         print(f"{service:11s} {instance:24s} {st['uptime_s']:7.0f} {_total(st['received']):9d} "
               f"{_total(st['published']):9d} {_total(st['rejected']):8d} {_total(st['dropped']):7d} "
               f"{_total(st['missed']):6d}  {info}")

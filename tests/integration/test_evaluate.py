@@ -80,6 +80,22 @@ def test_eval_cli_on_bad_input_says_what_is_wrong(tmp_path, capsys):
     assert "corrupt.mcap" in capsys.readouterr().err
 
 
+def test_eval_says_a_truncated_recording_is_truncated(tiny_recording, tmp_path, capsys):
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(open(tiny_recording, "rb").read()[:20000])
+    assert main(["eval", str(cut), "--quiet", "--no-cache"]) == 2
+    err = capsys.readouterr().err
+    assert "truncated" in err and "20,000 bytes" in err
+
+
+def test_eval_of_one_frame_videos_says_why_no_sequence_forms(core50_sample, capsys):
+    assert main(["eval", core50_sample, "--dataset", "core50", "--seg", "given", "--extractor", "hog-color",
+                 "--quiet", "--no-cache"]) == 2
+    err = capsys.readouterr().err
+    assert "fewer than 2 frames" in err and "a video of one frame makes no sequence" in err
+    assert "{" not in err          # a sentence, not a Python dict
+
+
 def test_eval_on_a_core50_layout(tmp_path):
     dataset_fixtures.write_core50(str(tmp_path / "c50"), sessions=(1, 2, 3), objects=(1, 2, 6, 7),
                                          frames=(0, 1, 2))

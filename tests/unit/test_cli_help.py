@@ -28,3 +28,13 @@ def test_rws_record_help_shows_its_flags_without_cpu_options(capsys):
     out = capsys.readouterr().out
     assert "--key" in out and "--duration" in out
     assert "--threads" not in out and "--nice" not in out
+
+
+def test_status_figures_read_as_clock_times_and_dashes():
+    import time
+
+    from rws.live import format_info
+    stamp = time.mktime((2026, 12, 16, 10, 21, 7, 0, 0, -1))
+    assert format_info("labels_refreshed_at", stamp) == "10:21:07"
+    assert format_info("loss", float("nan")) == "-" and format_info("labels_model_version", None) == "-"
+    assert format_info("loss", 0.123456) == "0.123" and format_info("sequences", 12) == "12"
