@@ -272,5 +272,7 @@ def negative_distribution(walk: np.ndarray) -> np.ndarray:
     comp = np.clip(comp, 0.0, None)
     rows = comp.sum(axis=1, keepdims=True)
     if np.any(rows <= 0):
-        raise ValueError("a negative distribution needs at least two sequences")
+        empty = np.flatnonzero(rows[:, 0] <= 0)
+        raise ValueError(f"no negative can be drawn for {len(empty)} of {len(comp)} sequences: the walk from them "
+                         "reaches every other sequence for certain (too few sequences, or all of them linked)")
     return comp / rows

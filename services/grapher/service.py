@@ -232,7 +232,13 @@ class GrapherWiring:
     def sample(self, n_triplets: int | None = None, fresh: bool = False) -> None:
         """Publish a batch (default ``--triplets-per-batch``); a fresh one is drawn with the base seed, as offline."""
         with self.service.timed("sample triplets"):
-            self._sample(n_triplets or self.args.triplets_per_batch, fresh)
+            try:
+                self._sample(n_triplets or self.args.triplets_per_batch, fresh)
+            except ValueError as exc:   # a graph too small to draw from yet: wait for more sequences
+                log.info("no triplets from %d sequences yet: %s", self.graph.n_sequences, exc)
+                self.new_since_sample = 0
+                self.settled = self.settled or fresh
+                self.last_sample = time.monotonic()
 
     def _sample(self, n_triplets: int, fresh: bool) -> None:
         seed = self.args.seed if fresh else self.args.seed + self.batches

@@ -127,3 +127,9 @@ def test_viewpoint_distance_new_rows_match_the_full_matrix():
     assert rows.shape == (3, 9)
     # torch.cdist takes the fast matrix-product path, exact to about 1e-3 here
     assert np.allclose(rows, full[6:], atol=5e-3)
+
+
+def test_two_linked_sequences_have_no_negative_and_say_so():
+    walk = walk_distribution(transition_matrix(np.array([[0.0, 1.0], [1.0, 0.0]])), 3)
+    with pytest.raises(ValueError, match="no negative can be drawn for 2 of 2 sequences"):
+        negative_distribution(walk)
