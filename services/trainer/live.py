@@ -19,18 +19,21 @@ already trained (so a replay after a restart is not trained twice).
 """
 from __future__ import annotations
 
+import copy
 import os
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, replace
 
 import numpy as np
 import torch
 
 from common.store import FeatureStore
-from common.wire import MODEL_TENSORS, ModelVersion, TripletBatch
 from common.types import Triplets
-from services.trainer.projection import Projection, TrainParams, new_projection, train_steps
+from common.wire import MODEL_TENSORS, ModelVersion, TripletBatch
+from services.trainer.projection import (Projection, TrainingInterrupted, TrainParams, new_projection,
+                                         train_steps)
 
 CHECKPOINT_VERSION = 1
 CONTINUED_EPOCHS = 5
@@ -85,8 +88,13 @@ class LiveTrainer:
         return replace(batch, anchor=batch.anchor[keep], positive=batch.positive[keep], negative=batch.negative[keep],
                        confidence=batch.confidence[keep])
 
-    def train(self, batch: TripletBatch) -> ModelVersion:
-        """Train on one batch (every named sequence must be stored) and return the new version."""
+    def train(self, batch: TripletBatch, should_stop: Callable[[], bool] | None = None) -> ModelVersion:
+        """Train on one batch (every named sequence must be stored) and return the new version.
+
+        If ``should_stop`` answers True during training, the model and optimiser
+        go back to what they were and :class:`TrainingInterrupted` is raised: the
+        batch is not counted as trained, so it is trained whole after a restart.
+        """
         if len(batch) == 0:
             raise ValueError(f"triplet batch {batch.batch_id!r} is empty")
         missing = self.missing(batch)
@@ -95,14 +103,19 @@ class LiveTrainer:
                              f"e.g. {missing[0]!r}")
         rows = [self.store.rows(batch.sequence_ids, getattr(batch, k)) for k in ("anchor", "positive", "negative")]
         features = self.store.features
+        before = copy.deepcopy((self.model, self.optimizer))   # together: the optimiser keeps pointing at the model
         if batch.fresh:
             self.model, self.optimizer = None, None
         if self.model is None:
             self.model = new_projection(features, self.params)
         params = self.params if batch.fresh else replace(self.params, seed=self.params.seed + self.trained_batches,
                                                          epochs=self.epochs_per_batch)
-        self.optimizer, history = train_steps(self.model, features, Triplets(*rows, batch.confidence), params,
-                                              self.optimizer)
+        try:
+            self.optimizer, history = train_steps(self.model, features, Triplets(*rows, batch.confidence), params,
+                                                  self.optimizer, should_stop)
+        except TrainingInterrupted:
+            self.model, self.optimizer = before
+            raise
         self.trained_batches += 1
         self.trained_triplets += len(batch)
         self.last_loss = history[-1]

@@ -5,12 +5,14 @@ Gamma is trained; the generic features Phi stay fixed.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from torch import nn
 
-from common.validation import check_features
 from common.types import Triplets
+from common.validation import check_features
 from services.trainer.params import TrainParams  # noqa: F401  (its home is params.py: no torch to import it)
 
 
@@ -96,12 +98,19 @@ def new_projection(features: np.ndarray, params: TrainParams) -> Projection:
     return model
 
 
+class TrainingInterrupted(Exception):
+    """``should_stop`` said stop before training finished; the model is left part-trained."""
+
+
 def train_steps(model: Projection, features: np.ndarray, triplets: Triplets, params: TrainParams,
-                optimizer: torch.optim.Optimizer | None = None) -> tuple[torch.optim.Optimizer, list[float]]:
+                optimizer: torch.optim.Optimizer | None = None,
+                should_stop: Callable[[], bool] | None = None) -> tuple[torch.optim.Optimizer, list[float]]:
     """Train ``model`` in place on mask triplets (indices into ``features``).
 
     Returns the optimiser (to continue training later, as the live trainer
-    does) and the mean loss of each epoch.
+    does) and the mean loss of each epoch. ``should_stop`` is asked before
+    every mini-batch (a service being stopped); when it answers True,
+    :class:`TrainingInterrupted` is raised.
     """
     if params.loss not in ("soft", "standard"):
         raise ValueError(f"loss must be 'soft' or 'standard', got {params.loss!r}")
@@ -125,6 +134,8 @@ def train_steps(model: Projection, features: np.ndarray, triplets: Triplets, par
         order = torch.randperm(len(a), generator=generator)
         total = 0.0
         for start in range(0, len(order), params.batch_size):
+            if should_stop is not None and should_stop():
+                raise TrainingInterrupted(f"stopped after {len(history)} of {params.epochs} epochs")
             batch = order[start:start + params.batch_size]
             ea, ep, en = model(x[a[batch]]), model(x[p[batch]]), model(x[n[batch]])
             loss = soft_triplet_loss(ea, ep, en, c[batch], params.alpha).mean()

@@ -30,7 +30,7 @@ from common.runtime import (MODEL_CACHE, SEQUENCES_CACHE, TRIPLETS_CACHE, Receiv
 from common.streams import SourceGaps
 from common.wire import TripletBatch, decode_sequence, decode_triplets, encode_model
 from services.trainer.live import CONTINUED_EPOCHS, LiveTrainer
-from services.trainer.projection import TrainParams
+from services.trainer.projection import TrainingInterrupted, TrainParams
 
 log = logging.getLogger(__name__)
 
@@ -149,7 +149,12 @@ class TrainerWiring:
 
     def _train(self, batch: TripletBatch) -> None:
         with self.service.timed("train batch"):
-            version = self.trainer.train(batch)
+            try:
+                version = self.trainer.train(batch, should_stop=self.service.stopping.is_set)
+            except TrainingInterrupted as exc:
+                log.info("stopping: batch %s not finished (%s); it is trained again after a restart",
+                         batch.batch_id, exc)
+                return
         with self.service.timed("checkpoint"):
             self.trainer.save(self.checkpoint_path, {"batch_gaps": self.batch_gaps.state()})
         self.models.put(encode_model(version))

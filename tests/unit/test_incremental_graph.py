@@ -16,7 +16,7 @@ from services.grapher.queries import parse_parameters, select_rows
 from services.recorder.pacing import Pacer, parse_rate
 from services.tracker.live import LiveTracker, LiveTrackParams
 from services.trainer.live import LiveTrainer, load_projection
-from services.trainer.projection import TrainParams, embed, train_projection
+from services.trainer.projection import TrainingInterrupted, TrainParams, embed, train_projection
 
 PARAMS = GraphParams(n_global_clusters=12, n_viewpoints=3)
 
@@ -200,6 +200,28 @@ def test_live_trainer_checkpoint_resumes_identically(tmp_path):
     assert all(np.allclose(va.state[k], vb.state[k]) for k in va.state)
     features = a.store.features
     assert np.allclose(embed(load_projection(va), features), embed(a.model, features), atol=1e-6)
+
+
+def test_a_stop_during_training_leaves_the_trainer_as_before_the_batch():
+    params = TrainParams(epochs=2, hidden_dim=16, out_dim=4, batch_size=16)
+    items = sequences(8)
+    trainer = LiveTrainer(params)
+    for sequence_id, _, _, features in items:
+        trainer.store.add(sequence_id, features)
+    ids = [s for s, *_ in items]
+    first = trainer.train(triplet_batch("x", ids))
+    asked = []
+    with pytest.raises(TrainingInterrupted):
+        trainer.train(triplet_batch("y", ids, seed=1), should_stop=lambda: asked.append(1) or len(asked) > 3)
+    assert trainer.version == 1 and trainer.trained_batches == 1 and not trainer.already_trained("y")
+    assert all(np.array_equal(first.state[k], trainer.current().state[k]) for k in first.state)
+    # the interrupted batch trains whole afterwards, as if the stop had never happened
+    again, fresh = trainer.train(triplet_batch("y", ids, seed=1)), LiveTrainer(params)
+    for sequence_id, _, _, features in items:
+        fresh.store.add(sequence_id, features)
+    fresh.train(triplet_batch("x", ids))
+    expected = fresh.train(triplet_batch("y", ids, seed=1))
+    assert all(np.allclose(again.state[k], expected.state[k]) for k in again.state)
 
 
 def test_a_fresh_batch_trains_exactly_what_rws_eval_trains():
