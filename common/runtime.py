@@ -67,6 +67,8 @@ LABEL_EVENTS_CACHE = 1
 HEARTBEAT_S = 1.0
 # The loop wakes at least this often to run periodic jobs and notice a stop.
 TICK_S = 0.1
+# How often a service that should have peers checks it has any (and warns if not).
+CONNECTION_CHECK_S = 10.0
 
 
 @dataclass
@@ -188,6 +190,9 @@ class Service:
         self._publishers: dict[str, Publisher] = {}
         self.stopping = threading.Event()
         self._token = None
+        # a router waits for clients; anything else with no router or peer is cut off, and should say so
+        self._endpoints = list(getattr(args, "connect", None) or [])
+        self._needs_peers = getattr(args, "mode", None) != "router"
         self._declared.append(self.session.declare_queryable(self.keys.status(name, self.instance),
                                                              self._answer_status))
 
@@ -310,8 +315,20 @@ class Service:
         if self._token is None:
             self._token = self.session.liveliness().declare_token(self.keys.health(self.name, self.instance))
             self._declared.append(self._token)
-            log.info("%s %s up (zenoh id %s, namespace %s)", self.name, self.instance, self.session.zid(),
-                     self.keys.namespace)
+            log.info("%s %s up (zenoh id %s, namespace %s, %s)", self.name, self.instance, self.session.zid(),
+                     self.keys.namespace, self._connections())
+            if self._needs_peers:
+                self.every(CONNECTION_CHECK_S, self._warn_if_alone)
+
+    def _connections(self) -> str:
+        routers, peers = len(list(self.session.info.routers_zid())), len(list(self.session.info.peers_zid()))
+        return f"connected to {routers} router(s) and {peers} peer(s)"
+
+    def _warn_if_alone(self) -> None:
+        if not list(self.session.info.routers_zid()) and not list(self.session.info.peers_zid()):
+            where = ", ".join(self._endpoints) or "no --connect endpoint given"
+            log.warning("%s is connected to no router or peer (%s): nothing reaches it; check the endpoint and "
+                        "that the router is running", self.name, where)
 
     def run(self) -> None:
         """Declare readiness, then handle samples and periodic jobs until SIGINT or SIGTERM; stop cleanly."""
