@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -40,6 +41,11 @@ SERVICE_MODULES = {
 PIPELINE = ("segmenter", "featurizer", "tracker", "grapher", "trainer")
 
 
+def zenoh_reason(exc: Exception) -> str:
+    """Zenoh's error without the location in its own Rust sources (``... at /root/.cargo/...``)."""
+    return re.sub(r"\s+at\s+/\S+", "", str(exc)).strip() or type(exc).__name__
+
+
 def _cli_session(args):
     """A session for a command-line client: the flags, else a client of the local router."""
     import zenoh
@@ -51,7 +57,7 @@ def _cli_session(args):
     try:
         return open_session(args, connect_timeout_s=5.0)
     except zenoh.ZError as exc:
-        raise ValueError(f"cannot reach {', '.join(args.connect) or 'a Zenoh router'} ({exc}); "
+        raise ValueError(f"cannot reach {', '.join(args.connect) or 'a Zenoh router'} ({zenoh_reason(exc)}); "
                          "pass the endpoint `rws up` printed with -e, or --config") from None
 
 
@@ -427,7 +433,7 @@ def cmd_up(args) -> int:
         print(f"rws up: {exc}", file=sys.stderr)
         return 1
     except zenoh.ZError as exc:
-        raise ValueError(f"zenoh: {exc}") from None
+        raise ValueError(f"zenoh: {zenoh_reason(exc)}") from None
     finally:
         if session is not None:
             session.close()

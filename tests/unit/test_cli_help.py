@@ -38,3 +38,9 @@ def test_status_figures_read_as_clock_times_and_dashes():
     assert format_info("labels_refreshed_at", stamp) == "10:21:07"
     assert format_info("loss", float("nan")) == "-" and format_info("labels_model_version", None) == "-"
     assert format_info("loss", 0.123456) == "0.123" and format_info("sequences", 12) == "12"
+
+
+def test_zenoh_errors_lose_the_rust_source_path():
+    from rws.live import zenoh_reason
+    raw = RuntimeError("Timeout! at /root/.cargo/git/checkouts/zenoh-cc237f2570fab813/1b3a1b8/io/zenoh-transport/src/x.rs:42.")
+    assert zenoh_reason(raw) == "Timeout!"
