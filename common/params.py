@@ -85,13 +85,6 @@ def parse_lam(text: str | float) -> float | str:
     return value
 
 
-def require_categories(value: int | str | None) -> int | None:
-    """``value`` unless it is "auto", which nothing can handle yet (K estimation is not implemented)."""
-    if value == AUTO:
-        raise ConfigError("categories=auto is not available yet")
-    return value
-
-
 # ---------------------------------------------------------------- declaring parameters
 
 def param(default: Any = _MISSING, *, help: str, flag: str | None = None,

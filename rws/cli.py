@@ -75,8 +75,9 @@ def add_eval_parser(sub) -> None:
                    help="segmentation: given (ground-truth masks), auto (our depth segmenter) or both")
     p.add_argument("--seeds", type=_positive_int, default=3, help="number of seeds (0..N-1) to average over")
     p.add_argument("--categories", type=parse_categories,
-                   help="number of categories K, a positive integer (default: the true number; 'auto' is not "
-                        "available yet)")
+                   help="number of categories K: a positive integer (default: the true number, so figures stay "
+                        "comparable to the paper), or 'auto' to estimate it from the data (clustering stability "
+                        "of the sequences' features; the estimate per seed is printed and written to the JSON)")
     add_params(p, LiveTrackParams, only=["min_sequence_length"])
     p.add_argument("--json", help="write all numbers to this JSON file")
     p.add_argument("--report", help="write report.md and PNG pictures into this folder")
@@ -109,14 +110,18 @@ def print_tables(results: dict) -> None:
     for mode, r in results["modes"].items():
         print(f"\n{mode} segmentation: {r['n_masks']} masks, {r['n_sequences']} sequences, "
               f"{r['n_videos']} videos; skipped: {r['skipped'] or 'nothing'}")
-        print(f"{'method':32s} {'ACC %':>14s} {'ARI':>14s} {'NMI':>14s}")
+        print(f"{'method':42s} {'ACC %':>14s} {'ARI':>14s} {'NMI':>14s}")
         for m in METHODS:
             s = r["methods"].get(m)
             if s is None:
                 continue
-            print(f"{METHOD_TITLES[m]:32s} " + " ".join(
+            print(f"{METHOD_TITLES[m]:42s} " + " ".join(
                 f"{s[k]['mean']:7.{1 if k == 'acc' else 3}f} ± {s[k]['std']:.{1 if k == 'acc' else 3}f}".rjust(14)
                 for k in ("acc", "ari", "nmi")))
+        categories = r.get("categories") or {}
+        if categories.get("estimated"):
+            print(f"K estimated per seed: {', '.join(map(str, categories['estimated']))} "
+                  f"(true: {categories['true']})")
         print("Table II (best f_0.5): " + ", ".join(
             f"{MATCHING_TITLES[m]} {r['matching'][m]['f_beta']:.3f}" for m in MATCHING_METHODS))
         if r.get("segmentation"):

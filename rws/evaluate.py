@@ -28,17 +28,23 @@ from services.featurizer.crops import crop_segment
 from services.featurizer.extractors import FeatureExtractor
 from services.grapher.builder import SequenceGraph, build_graph
 from services.grapher.graph import viewpoint_centroids, viewpoint_distance
-from services.grapher.labels import category_labels
+from services.grapher.labels import category_labels, label_masks
+from services.grapher.partition import estimate_categories
 from services.grapher.sampling import mask_triplets, random_walk_triplets, tracking_triplets, transitive_triplets
 from services.segmenter.quality import assign_instances, combine_quality, segmentation_quality
 from services.segmenter.segment import SegmenterParams, segment_frame
 from services.tracker.tracking import MIN_TRACK_LENGTH, VideoTracks
+from services.trainer.baselines import dec_labels, deepcluster_labels
 from services.trainer.projection import TrainParams, embed, train_projection
 from rws.params import MethodParams  # noqa: F401  (defined beside the flags, without torch)
 
 log = logging.getLogger(__name__)
 
-METHODS = ("kmeans", "tracking", "transitive", "rws-binary", "rws-weighted", "rws-standard-triplet")
+# the paper's Table I rows first, in its order (their numbers stay comparable run to run), then the rows added since;
+# DEFAULT_METHOD is what the live grapher serves
+METHODS = ("kmeans", "tracking", "transitive", "rws-binary", "rws-weighted", "rws-standard-triplet",
+           "dec", "deepcluster", "features-sequence-spectral", "rws-sequence-spectral")
+DEFAULT_METHOD = "rws-sequence-spectral"
 MATCHING_METHODS = ("mean-feature-distance", "top-ten-nearest-viewpoints", "cut-sequence-matching",
                     "viewpoint-matching")
 THUMBNAIL = 48
@@ -256,51 +262,75 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
                    combine_quality(quality_parts))
 
 
-def _train_and_cluster(masks: MaskSet, triplets: Triplets, params: TrainParams, n_categories: int,
-                       seed: int, n_init: int) -> np.ndarray:
+def _trained_embedding(masks: MaskSet, triplets: Triplets, params: TrainParams, seed: int) -> np.ndarray:
+    """Gamma(Phi) of every mask, Gamma trained on the mask triplets drawn from ``triplets``."""
     mask_level = mask_triplets(triplets, masks.sequence_index, seed=seed)
     model, _ = train_projection(masks.features, mask_level, params)
-    return category_labels(embed(model, masks.features), n_categories, seed=seed, n_init=n_init)
+    return embed(model, masks.features)
 
 
 def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_graph: SequenceGraph,
-                  n_categories: int, params: MethodParams, seed: int) -> np.ndarray:
-    """Category label of every mask under one compared method, for one seed."""
+                  n_categories: int, params: MethodParams, seed: int, trained: dict | None = None) -> np.ndarray:
+    """Category label of every mask under one compared method, for one seed.
+
+    ``trained`` (one dict per seed) keeps each trained Gamma(Phi): rws-sequence-spectral
+    clusters the very embedding rws-weighted trains (same triplets, same seed), so
+    with both in one run Gamma is trained once.
+    """
     train = TrainParams(**{**asdict(params.train), "seed": seed})
     n = params.n_triplets
+    trained = {} if trained is None else trained
     if method == "kmeans":
         return category_labels(masks.features, n_categories, seed=seed, n_init=params.kmeans_n_init)
+    if method == "dec":
+        return dec_labels(masks.features, n_categories, seed=seed)
+    if method == "deepcluster":
+        return deepcluster_labels(masks.features, n_categories, seed=seed)
+    if method == "features-sequence-spectral":   # the partition on Phi itself: no graph, no training
+        return label_masks(masks.features, masks.sequence_index, n_categories, seed, "sequence-spectral",
+                           partition=params.partition, graph_weights=graph.weights)
     if method == "tracking":
         triplets = tracking_triplets(masks.video_of_sequence, n, seed=seed)
     elif method == "transitive":
         triplets = transitive_triplets(graph.weights, masks.video_of_sequence, n, seed=seed)
     elif method == "rws-binary":
         triplets = random_walk_triplets(binary_graph.walk, binary_graph.weights, n, seed, params.positive_self)
-    elif method in ("rws-weighted", "rws-standard-triplet"):
+    elif method in ("rws-weighted", "rws-standard-triplet", "rws-sequence-spectral"):
         triplets = random_walk_triplets(graph.walk, graph.weights, n, seed, params.positive_self)
         if method == "rws-standard-triplet":
             train.loss = "standard"
     else:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    return _train_and_cluster(masks, triplets, train, n_categories, seed, params.kmeans_n_init)
+    gamma = "rws-weighted" if method == "rws-sequence-spectral" else method
+    if gamma not in trained:
+        trained[gamma] = _trained_embedding(masks, triplets, train, seed)
+    if method == "rws-sequence-spectral":
+        # ours: the paper's Gamma, then the sequences partitioned, each mask taking its sequence's label
+        return label_masks(trained[gamma], masks.sequence_index, n_categories, seed, "sequence-spectral",
+                           partition=params.partition, graph_weights=graph.weights)
+    return category_labels(trained[gamma], n_categories, seed=seed, n_init=params.kmeans_n_init)
 
 
 def _summary(values: list[float]) -> dict:
     return {"mean": float(np.mean(values)), "std": float(np.std(values)), "runs": [float(v) for v in values]}
 
 
-def run_methods(masks: MaskSet, n_categories: int, seeds: Iterable[int], params: MethodParams = MethodParams(),
-                methods: Iterable[str] = METHODS, progress: bool = False,
-                timings: dict | None = None) -> tuple[dict, dict, SequenceGraph]:
+def run_methods(masks: MaskSet, n_categories: int | str, seeds: Iterable[int], params: MethodParams = MethodParams(),
+                methods: Iterable[str] = METHODS, progress: bool = False, timings: dict | None = None,
+                estimated: list | None = None) -> tuple[dict, dict, SequenceGraph]:
     """Score each method over the seeds; returns (scores, labels and graph of the first seed).
 
     scores[method][metric] = {"mean", "std", "runs"} with ACC in percent.
-    Only masks with a ground-truth category are scored.
+    Only masks with a ground-truth category are scored. ``n_categories``
+    "auto": K is estimated for each seed from the features alone
+    (services.grapher.partition.estimate_categories), every method of that
+    seed uses it, and the estimates are appended to ``estimated``.
     """
     seeds = list(seeds)
     methods = list(methods)
     n_sequences = len(masks.sequence_ids)
-    if n_categories > n_sequences:
+    auto = n_categories == "auto"
+    if not auto and n_categories > n_sequences:
         raise ValueError(f"K = {n_categories} categories is more than the {n_sequences} sequences found")
     scored = masks.category >= 0
     if scored.sum() == 0:
@@ -311,14 +341,21 @@ def run_methods(masks: MaskSet, n_categories: int, seeds: Iterable[int], params:
     timings = timings if timings is not None else {}
     steps = tqdm(total=len(seeds) * len(methods), desc="methods", unit="run", disable=not progress)
     for seed in seeds:
+        if auto:
+            t0 = time.perf_counter()
+            n_categories, _ = estimate_categories(masks.features, masks.sequence_index, seed=seed)
+            timings.setdefault("estimate_categories_s", []).append(time.perf_counter() - t0)
+            if estimated is not None:
+                estimated.append(int(n_categories))
         t0 = time.perf_counter()
         graph = build_graph(masks.features, masks.sequence_index, params.graph, seed=seed)
         binary = graph.with_binary(True, params.graph.horizon)
         timings.setdefault("graph_s", []).append(time.perf_counter() - t0)
         first_graph = first_graph or graph
+        trained: dict = {}
         for method in methods:
             t0 = time.perf_counter()
-            labels = method_labels(method, masks, graph, binary, n_categories, params, seed)
+            labels = method_labels(method, masks, graph, binary, n_categories, params, seed, trained)
             timings.setdefault(f"{method}_s", []).append(time.perf_counter() - t0)
             for metric, value in clustering_scores(masks.category[scored], labels[scored]).items():
                 runs[method][metric].append(value)

@@ -10,9 +10,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rws.evaluate import (MaskSet, MethodParams, NoMasksError, cached_masks, collect_masks, feature_cache_key,
+from rws.evaluate import (DEFAULT_METHOD, MaskSet, MethodParams, NoMasksError, cached_masks, collect_masks, feature_cache_key,
                              matching_scores, run_methods)
-from common.params import require_categories
 from common.recording import ReadStats, iter_recording, read_info
 from rws.report import draw_accuracy_bars, draw_clusters, draw_graph, markdown_report
 from common.types import Frame, GroundTruth
@@ -61,7 +60,7 @@ def recording_source(path: str) -> Source:
 class EvalOptions:
     segmentations: tuple[str, ...] = ("given", "auto")
     seeds: tuple[int, ...] = (0, 1, 2)
-    n_categories: int | str | None = None   # K; default: the number of true categories ("auto": not yet)
+    n_categories: int | str | None = None   # K; default: the number of true categories; "auto": estimated
     extractor: str = "efficientnet-lite0"
     methods: MethodParams = field(default_factory=MethodParams)
     segmenter: SegmenterParams = field(default_factory=SegmenterParams)
@@ -84,7 +83,6 @@ def _json_safe(value):
 def evaluate_source(source: Source, options: EvalOptions, json_path: str | None = None,
                     report_dir: str | None = None) -> dict:
     """Run every segmentation mode and method; write the JSON and the report if asked."""
-    require_categories(options.n_categories)      # "auto" (K estimation) is not implemented yet
     extractor = make_extractor(options.extractor)
     results: dict = {"recording": source.name, "seeds": list(options.seeds), "extractor": extractor.name,
                      "category_names": source.category_names, "modes": {}}
@@ -119,10 +117,12 @@ def evaluate_source(source: Source, options: EvalOptions, json_path: str | None 
             continue
         timings["masks_and_features_s"] = time.perf_counter() - t0
         scored = masks.category >= 0
-        k = options.n_categories or len(np.unique(masks.category[scored]))
+        true_k = len(np.unique(masks.category[scored]))
+        k = options.n_categories or true_k
         method_timings: dict = {}
+        estimated: list[int] = []
         scores, first_labels, graph = run_methods(masks, k, options.seeds, options.methods, progress=options.progress,
-                                           timings=method_timings)
+                                                  timings=method_timings, estimated=estimated)
         t0 = time.perf_counter()
         matching = matching_scores(masks)
         timings["table_ii_s"] = time.perf_counter() - t0
@@ -133,14 +133,15 @@ def evaluate_source(source: Source, options: EvalOptions, json_path: str | None 
             "n_scored": int(scored.sum()), "n_sequences": len(masks.sequence_ids), "n_videos": len(masks.video_ids),
             "skipped": masks.skipped, "segmentation": masks.segmentation,
             "features_from_cache": cached, "timings": timings,
+            # K: the truth, what the methods used ("auto": estimated per seed, in seed order)
+            "categories": {"true": int(true_k), "used": k, "estimated": estimated or None},
         }
         if report_dir is not None:
             os.makedirs(report_dir, exist_ok=True)
             paths = [os.path.join(report_dir, f"graph-{segmentation}.png"),
                      os.path.join(report_dir, f"clusters-{segmentation}.png")]
             draw_graph(graph, masks.sequence_category(), paths[0])
-            draw_clusters(masks, first_labels["rws-weighted"] if "rws-weighted" in first_labels
-                          else next(iter(first_labels.values())), paths[1])
+            draw_clusters(masks, first_labels.get(DEFAULT_METHOD, next(iter(first_labels.values()))), paths[1])
             pictures[segmentation] = paths
     if not results["modes"]:
         why = "; ".join(f"{mode}: {reason}" for mode, reason in results.get("modes_skipped", {}).items())

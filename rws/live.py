@@ -274,8 +274,8 @@ def add_up_parser(sub) -> None:
     from services.grapher.params import GraphParams
     add_params(p, FeaturizerParams, only=["extractor"])
     p.add_argument("--categories", type=parse_categories,
-                   help="K, a positive integer (default: the recording's number of categories; 'auto' is not "
-                        "available yet)")
+                   help="K: a positive integer, or 'auto' to let the grapher estimate it (default: the "
+                        "recording's number of categories where it names them, else auto; rws eval's rule)")
     p.add_argument("--rate", default="max", help="recorder rate: max (default), recorded or frames per second")
     p.add_argument("--duration", type=float, help="stop everything after this many seconds (default: Ctrl-C)")
     p.add_argument("--rows", type=int, default=15, help="label rows printed per refresh (default 15)")
@@ -376,9 +376,7 @@ def cmd_up(args) -> int:
     from common.zenoh_session import open_client
     state = args.state_dir or tempfile.mkdtemp(prefix="rws-up-")
     recording = args.recording or demo_recording(os.path.join(os.path.expanduser("~/.cache"), "rws"))
-    categories = args.categories or len(read_info(recording).category_names)
-    if not categories:
-        raise ValueError(f"{recording} does not name its categories; pass --categories")
+    categories = args.categories or len(read_info(recording).category_names) or "auto"
     endpoint = free_endpoint(args.listen)
     client = client_arguments(endpoint, args.namespace)
     processes = Processes(os.path.join(state, "logs"))

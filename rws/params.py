@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from common.params import param, positive_int
-from services.grapher.params import GraphParams
+from services.grapher.params import GraphParams, PartitionParams
 from services.trainer.params import TrainParams
 
 
@@ -20,6 +20,8 @@ class MethodParams:
     positive_self: bool = param(True, help="whether a walk may return the anchor's own sequence as its positive "
                                            "(see random_walk_triplets)")
     kmeans_n_init: int = param(10, type=positive_int, help="k-means restarts behind the labels")
+    partition: PartitionParams = param(default_factory=PartitionParams,
+                                       help="the sequence partition of the default method (rws-sequence-spectral)")
 
 
 __all__ = ["MethodParams"]

@@ -20,6 +20,10 @@ METHOD_TITLES = {
     "rws-binary": "Ours (binary graph)",
     "rws-weighted": "Ours (weighted graph)",
     "rws-standard-triplet": "Ours (standard triplet loss)",
+    "dec": "DEC",
+    "deepcluster": "DeepCluster",
+    "features-sequence-spectral": "Phi + sequence spectral (no graph)",
+    "rws-sequence-spectral": "Ours: Gamma + sequence spectral (default)",
 }
 MATCHING_TITLES = {
     "mean-feature-distance": "Mean feature distance",
@@ -39,6 +43,11 @@ def markdown_report(results: dict, pictures: dict[str, list[str]]) -> str:
              f"Seeds: {results['seeds']}; K = {results['n_categories']} categories; "
              f"features: {results['extractor']}.", ""]
     modes = list(results["modes"])
+    for mode in modes:
+        categories = results["modes"][mode].get("categories") or {}
+        if categories.get("estimated"):
+            lines += [f"K estimated ({mode} segmentation), per seed: {categories['estimated']} "
+                      f"(true: {categories['true']}).", ""]
     lines += ["## Table I: clustering of masks (ACC %, ARI, NMI; mean ± std over seeds)", ""]
     header = "| method | " + " | ".join(f"{m} ACC | {m} ARI | {m} NMI" for m in modes) + " |"
     lines += [header, "|" + "---|" * (1 + 3 * len(modes))]
@@ -60,7 +69,7 @@ def markdown_report(results: dict, pictures: dict[str, list[str]]) -> str:
                      f" ({r['n_scored']} scored); skipped: {r['skipped'] or 'nothing'}")
         if r.get("segmentation"):
             q = r["segmentation"]
-            lines.append(f"  - segmentation vs ground truth: " + ", ".join(
+            lines.append("  - segmentation vs ground truth: " + ", ".join(
                 f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in q.items()))
     lines += ["", "## Timings (seconds)", ""]
     for mode in modes:

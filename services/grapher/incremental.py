@@ -19,10 +19,11 @@ costs only the new rows and columns:
   n x n matrix power, O(n^3), which bounds how often one can sample on
   graphs of many thousand sequences.
 
-Category labels: embed every mask with the latest projection, k-means into K
-(the offline ``category_labels``), majority per sequence, and rename the
-clusters to agree best with the previous refresh (``stable_relabel``), so a
-category id keeps its meaning.
+Category labels: embed every mask with the latest projection, label the masks
+with the offline ``label_masks`` (by default the sequence partition of rws
+eval's default method: each mask takes its sequence's label), majority per
+sequence, and rename the clusters to agree best with the previous refresh
+(``stable_relabel``), so a category id keeps its meaning.
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ from common.validation import check_features
 from services.grapher.builder import GraphParams, SequenceGraph, combine_graph, global_cluster_count
 from services.grapher.graph import (_nearest_centroid, cluster_histograms, global_clusters, shared_cluster_counts,
                                     viewpoint_centroids, viewpoint_distance)
-from services.grapher.labels import category_labels, sequence_labels, stable_relabel
+from services.grapher.labels import label_masks, sequence_labels, stable_relabel
 from services.grapher.sampling import mask_triplets, random_walk_triplets
 
 STATE_VERSION = 1
@@ -257,11 +258,13 @@ class IncrementalGraph:
         rows = self.mask_sequence[masks]
         return np.stack([rows, masks - starts[rows]], axis=1)
 
-    def relabel(self, embeddings: np.ndarray, n_categories: int, seed: int, n_init: int = 10) -> SequenceLabels:
-        """K categories from the embedded masks, renamed to agree with the previous refresh."""
+    def relabel(self, embeddings: np.ndarray, n_categories: int, seed: int, n_init: int = 10,
+                method: str = "sequence-spectral") -> SequenceLabels:
+        """K categories from the embedded masks (``method``: one of labels.LABELLINGS, as offline), renamed to
+        agree with the previous refresh."""
         if len(embeddings) != self.n_masks:
             raise ValueError(f"{len(embeddings)} embeddings for {self.n_masks} masks")
-        masks = category_labels(embeddings, n_categories, seed=seed, n_init=n_init)
+        masks = label_masks(embeddings, self.mask_sequence, n_categories, seed, method, n_init=n_init)
         sequences = sequence_labels(masks, self.mask_sequence, self.n_sequences)
         previous = np.full(self.n_sequences, -1, dtype=np.int64)
         if self.labels is not None:

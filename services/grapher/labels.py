@@ -1,4 +1,17 @@
-"""Category labels: k-means with K clusters on Gamma(Phi), per mask and per sequence."""
+"""Category labels from embedded masks: the one seam every final clusterer fits.
+
+``label_masks(embeddings, sequence_index, K, seed, method)`` gives every mask
+a category in [0, K). The methods (:data:`LABELLINGS`):
+
+- ``sequence-spectral`` (the default): the sequences are partitioned by
+  spectral clustering of their descriptors (services.grapher.partition) and
+  every mask takes its sequence's label: the masks of one tracked sequence
+  are one object.
+- ``mask-kmeans`` (the paper's): k-means with K clusters on the masks, one
+  by one.
+
+Offline (rws eval) and live (the grapher) both call it.
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -6,6 +19,7 @@ from scipy.optimize import linear_sum_assignment
 from sklearn.cluster import KMeans
 
 from common.validation import check_features
+from services.grapher.params import PartitionParams
 
 
 def category_labels(embeddings: np.ndarray, n_categories: int, seed: int = 0, n_init: int = 10) -> np.ndarray:
@@ -52,3 +66,23 @@ def stable_relabel(previous: np.ndarray, current: np.ndarray) -> np.ndarray:
         if cluster not in mapping:
             mapping[cluster] = next(free)
     return np.array([mapping[int(c)] for c in current], dtype=np.int64)
+
+
+LABELLINGS = ("sequence-spectral", "mask-kmeans")
+
+
+def label_masks(embeddings: np.ndarray, sequence_index: np.ndarray, n_categories: int, seed: int = 0,
+                method: str = "sequence-spectral", n_init: int = 10, partition: PartitionParams = PartitionParams(),
+                graph_weights: np.ndarray | None = None) -> np.ndarray:
+    """(n_masks,) category of every embedded mask by one of :data:`LABELLINGS` (see the module docstring).
+
+    ``n_init`` is mask-kmeans's number of restarts; ``partition`` and
+    ``graph_weights`` (the sequence graph W, used when partition.graph_weight
+    > 0) are sequence-spectral's.
+    """
+    if method == "mask-kmeans":
+        return category_labels(embeddings, n_categories, seed=seed, n_init=n_init)
+    if method == "sequence-spectral":
+        from services.grapher.partition import sequence_partition
+        return sequence_partition(embeddings, sequence_index, n_categories, seed, graph_weights, partition)
+    raise ValueError(f"unknown labelling {method!r}; choose from {', '.join(LABELLINGS)}")

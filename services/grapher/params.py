@@ -37,3 +37,17 @@ class GraphParams:
                                  help="W- as the 'sum' (paper) or the 'mean' of the matched viewpoint distances, "
                                       "see viewpoint_distance")
     binary: bool = param(False, help="keep only the graph's structure (the paper's binary-graph ablation)")
+
+
+@dataclass
+class PartitionParams:
+    """The sequence-level partition behind the default labels (services.grapher.partition)."""
+
+    n_neighbors: int = param(10, type=positive_int,
+                             help="k of the self-tuning kNN affinity between sequences (capped at n_sequences - 1); "
+                                  "10 is about the smallest category's size in sequences on our benchmarks (8 on "
+                                  "fruits360, 15 on the turntable): a neighbourhood must stay mostly inside one "
+                                  "category, and below ~7 the kNN graph falls apart into instances")
+    graph_weight: float = param(0.0, help="beta in A = A_knn + beta W / max(W); 0: the kNN affinity alone (the "
+                                          "graph already shaped Gamma; adding it moved ACC by under a point)")
+    n_init: int = param(10, type=positive_int, help="k-means restarts on the spectral embedding")

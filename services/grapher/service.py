@@ -35,7 +35,7 @@ import zenoh
 
 from common.journal import Journal, JournalRecord
 from common.params import (KEEP, RESET, add_params, add_state_arguments, flags, param, params_from_args,
-                           parse_categories, positive_int, require_categories, resolve_saved_state,
+                           parse_categories, positive_int, resolve_saved_state,
                            state_differences)
 from common.runtime import (LABEL_EVENTS_CACHE, MODEL_CACHE, SEQUENCES_CACHE, TRIPLETS_CACHE, Received, Service,
                             add_service_arguments, default_state_dir, run_service)
@@ -44,11 +44,16 @@ from common.wire import (LabelsEvent, LabelTable, ModelVersion, ClosedSequence, 
                          decode_sequence, encode_labels, encode_labels_event, encode_triplets)
 from services.grapher.builder import GraphParams
 from services.grapher.incremental import IncrementalGraph
+from services.grapher.labels import LABELLINGS
+from services.grapher.partition import estimate_categories
 from services.grapher.queries import parse_parameters, select_rows
 from services.trainer.live import load_projection
 from services.trainer.projection import embed
 
 log = logging.getLogger(__name__)
+
+# K is estimated only from this many sequences on (estimate_categories wants several per category)
+MIN_SEQUENCES_TO_ESTIMATE = 18
 
 
 @dataclass
@@ -56,8 +61,13 @@ class GrapherOptions:
     """The grapher service's own parameters (the graph's are GraphParams)."""
 
     state_dir: str = param(default_factory=lambda: default_state_dir("grapher"), help="where the state is persisted")
-    categories: int | str = param(10, type=parse_categories, help="number of categories K (a positive integer; "
-                                                                   "'auto' is not available yet)")
+    categories: int | str = param("auto", type=parse_categories,
+                                  help="number of categories K: a positive integer, or 'auto' to estimate it from "
+                                       "the sequences' features as rws eval --categories auto does (re-estimated "
+                                       "when the sequences grew by a fifth, and when the stream settles)")
+    labelling: str = param("sequence-spectral", choices=LABELLINGS,
+                           help="how labels are drawn from Gamma(Phi): rws eval's default (the sequences "
+                                "partitioned, each mask taking its sequence's label) or the paper's k-means per mask")
     refit_growth: float = param(0.25, help="refit the global clusters when the masks grew by this fraction")
     triplets_per_batch: int = param(2000, type=positive_int, help="triplets per batch")
     sample_every: int = param(20, type=positive_int, help="sample after this many new sequences")
@@ -96,7 +106,6 @@ def saved_graph_differences(graph: IncrementalGraph, args: argparse.Namespace):
 class GrapherWiring:
     def __init__(self, service: Service, args: argparse.Namespace):
         self.service, self.args, self.keys = service, args, service.keys
-        require_categories(args.categories)
         os.makedirs(args.state_dir, exist_ok=True)
         self.state_path = os.path.join(args.state_dir, "graph.npz")
         self.model_path = os.path.join(args.state_dir, "model.bin")
@@ -129,11 +138,13 @@ class GrapherWiring:
         self._load_model()
         self.new_since_sample = 0
         self.settled = bool(extra.get("settled", False))   # a fresh batch was drawn on the graph as it stands
+        self._estimate: tuple[int, int, bool] | None = None   # (K, sequences it saw, settled then) with --categories auto
         self.last_sample = self.last_refresh = self.last_snapshot = self.last_sequence = time.monotonic()
         self.dirty = self.labels_dirty = False
         self.published: tuple[LabelTable, bytes] | None = None
         if self.graph.labels is not None:
-            self._publish_table(extra.get("refreshed_at", time.time()), extra.get("labels_model_version", 0))
+            self._publish_table(extra.get("refreshed_at", time.time()), extra.get("labels_model_version", 0),
+                                int(extra.get("n_categories") or int(self.graph.labels.sequence_labels.max()) + 1))
         self.journal = Journal(journal_path)
         replayed = 0
         for record in self.journal.replay():
@@ -223,7 +234,7 @@ class GrapherWiring:
                     with self.service.timed("refit on quiet"):
                         self.graph.refit()
                 self.sample(a.settle_triplets, fresh=True)
-        if self.labels_dirty and now - self.last_refresh >= a.refresh_min_s and self.graph.n_masks >= a.categories:
+        if self.labels_dirty and now - self.last_refresh >= a.refresh_min_s and self.categories() is not None:
             self.refresh_labels()
         if self.dirty and now - self.last_snapshot >= a.snapshot_every_s:
             self.snapshot()
@@ -260,17 +271,41 @@ class GrapherWiring:
         self.last_sample = time.monotonic()
         self.dirty = True
 
+    def categories(self) -> int | None:
+        """K for the next refresh: the flag's number, or the estimate (None while too few sequences for either).
+
+        The estimate (services.grapher.partition.estimate_categories, on Phi,
+        exactly as rws eval --categories auto) costs seconds on hundreds of
+        sequences, so it is kept until the sequences grew by a fifth or the
+        stream settled.
+        """
+        n = self.graph.n_sequences
+        if self.args.categories != "auto":
+            return self.args.categories if n >= self.args.categories else None
+        if n < MIN_SEQUENCES_TO_ESTIMATE:
+            return None
+        stale = (self._estimate is None or n >= self._estimate[1] * 1.2
+                 or (self.settled and self._estimate[2] is False))
+        if stale:
+            with self.service.timed("estimate categories"):
+                k, _ = estimate_categories(self.graph.features, self.graph.mask_sequence, seed=self.args.seed)
+            self._estimate = (int(k), n, self.settled)
+            log.info("estimated K = %d from %d sequences", k, n)
+        return self._estimate[0]
+
     def refresh_labels(self) -> None:
         with self.service.timed("refresh labels"):
             self._refresh_labels()
 
     def _refresh_labels(self) -> None:
+        k = self.categories()
         features = self.graph.features
         embeddings = embed(self.projection, features) if self.projection is not None else features
-        self.graph.relabel(embeddings, self.args.categories, seed=self.args.seed, n_init=self.args.kmeans_n_init)
-        self._publish_table(time.time(), self.model.version if self.model is not None else 0)
+        self.graph.relabel(embeddings, k, seed=self.args.seed, n_init=self.args.kmeans_n_init,
+                           method=self.args.labelling)
+        self._publish_table(time.time(), self.model.version if self.model is not None else 0, k)
         table = self.published[0]
-        sizes = np.bincount(table.labels, minlength=self.args.categories)
+        sizes = np.bincount(table.labels, minlength=k)
         self.service.publisher("label_events", self.keys.label_events, reliable=True, cache=LABEL_EVENTS_CACHE).put(
             encode_labels_event(LabelsEvent(table.model_version, table.refreshed_at, len(table),
                                             table.n_categories, sizes.tolist())))
@@ -278,11 +313,11 @@ class GrapherWiring:
         self.last_refresh = time.monotonic()
         self.dirty = True
 
-    def _publish_table(self, refreshed_at: float, model_version: int) -> None:
+    def _publish_table(self, refreshed_at: float, model_version: int, n_categories: int) -> None:
         labels = self.graph.labels
         n = len(labels.sequence_labels)
         counts = self.graph.mask_counts[:n].copy()
-        table = LabelTable(model_version, float(refreshed_at), self.args.categories, self.graph.sequence_ids[:n],
+        table = LabelTable(model_version, float(refreshed_at), n_categories, self.graph.sequence_ids[:n],
                            self.graph.camera_ids[:n], self.graph.video_ids[:n], labels.sequence_labels.copy(),
                            counts, labels.mask_labels[:int(counts.sum())].copy(), n)
         # one assignment: a query on Zenoh's thread sees the old pair or the new one, never a mix
@@ -298,7 +333,8 @@ class GrapherWiring:
             "gaps": self.gaps.state(), "extractor": self.extractor, "batches": self.batches,
             "settled": self.settled,
             "refreshed_at": table.refreshed_at if table else None,
-            "labels_model_version": table.model_version if table else 0})
+            "labels_model_version": table.model_version if table else 0,
+            "n_categories": table.n_categories if table else None})
         self.journal.clear()
         self.dirty = False
         self.last_snapshot = time.monotonic()
@@ -312,6 +348,8 @@ class GrapherWiring:
             "model_version": self.model.version if self.model else 0,
             "labelled_sequences": len(table) if table else 0,
             "labels_model_version": table.model_version if table else None,
+            "categories": table.n_categories if table else None,
+            "categories_estimated": self.args.categories == "auto",
             "labels_refreshed_at": table.refreshed_at if table else None})
 
     # ------------------------------------------------------------ queries (on Zenoh's thread)

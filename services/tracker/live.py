@@ -27,7 +27,7 @@ stream needs and a recording does not:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

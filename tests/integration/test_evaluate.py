@@ -164,7 +164,3 @@ def test_eval_categories_takes_a_positive_int_or_auto(tiny_recording, tmp_path, 
     assert _eval_options(build_parser().parse_args(["eval", "x.mcap"])).n_categories is None
     with pytest.raises(SystemExit):
         build_parser().parse_args(["eval", "x.mcap", "--categories", "0"])
-    capsys.readouterr()
-    # K estimation is not there yet: "auto" stops with a clear message before any work
-    assert main(["eval", tiny_recording, "--categories", "auto", "--quiet", "--no-cache"]) == 2
-    assert "categories=auto is not available yet" in capsys.readouterr().err

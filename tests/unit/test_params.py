@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from common.params import (AUTO, KEEP, RESET, RESUME, ConfigError, Difference, StateConflict, add_params, flags,
-                           param, params_from_args, parse_categories, parse_lam, require_categories,
+                           param, params_from_args, parse_categories, parse_lam,
                            resolve_saved_state, state_differences, to_argv)
 from rws.params import MethodParams
 from services.featurizer.extractors import EXTRACTORS, extractor_names
@@ -115,9 +115,6 @@ def test_categories_is_a_positive_int_or_auto():
     assert parse_lam("auto") == AUTO and parse_lam("0.25") == 0.25
     with pytest.raises(argparse.ArgumentTypeError):
         parse_lam("0")
-    assert require_categories(5) == 5 and require_categories(None) is None
-    with pytest.raises(ValueError, match="categories=auto is not available yet"):
-        require_categories("auto")
     grapher = _service_parser("grapher")
     assert grapher.parse_args(["--categories", "auto"]).categories == AUTO
     assert grapher.parse_args(["--categories", "4"]).categories == 4
