@@ -19,7 +19,7 @@
 5. With ``--offline``: once training settled, the live labels (masks=true)
    scored against the ground truth, and rws eval's own code
    (``collect_masks`` + ``run_methods``, automatic segmentation,
-   rws-weighted and k-means, same extractor) on the same recording, over
+   the default method the grapher serves and k-means, same extractor) on the same recording, over
    the same ``--seeds`` as the live runs (one pipeline run per seed).
 """
 from __future__ import annotations
@@ -213,13 +213,13 @@ def losses(result: dict) -> dict:
 
 
 def offline_scores(recording: str, extractor_name: str, seeds: list[int]) -> dict:
-    from rws.evaluate import MethodParams, collect_masks, run_methods
+    from rws.evaluate import DEFAULT_METHOD, MethodParams, collect_masks, run_methods
     from services.featurizer.extractors import make_extractor
     torch.set_num_threads(2)
     masks = collect_masks(iter_recording(recording), "auto", make_extractor(extractor_name))
     k = len(np.unique(masks.category[masks.category >= 0]))
     scores, _, _ = run_methods(masks, len(read_info(recording).category_names) or k, seeds, MethodParams(),
-                               methods=("kmeans", "rws-weighted"))
+                               methods=("kmeans", "rws-weighted", DEFAULT_METHOD))
     return {"n_masks": int(len(masks.features)), "n_sequences": len(masks.sequence_ids),
             **{m: {metric: s[metric]["mean"] for metric in s} | {"acc_runs": s["acc"]["runs"]} for m, s in scores.items()}}
 
@@ -293,12 +293,14 @@ def main() -> int:
     if args.offline:
         offline = offline_scores(recording, args.extractor, args.seeds)
         live_acc = [r["live"]["acc"] for r in runs]
+        from rws.evaluate import DEFAULT_METHOD
+        ours = offline[DEFAULT_METHOD]
         print(f"\nrws eval on the same recording ({offline['n_masks']} masks, {offline['n_sequences']} sequences), "
-              f"seeds {args.seeds}: rws-weighted ACC {offline['rws-weighted']['acc']:.1f}% "
-              f"(runs {[round(a, 1) for a in offline['rws-weighted']['acc_runs']]}), "
+              f"seeds {args.seeds}: {DEFAULT_METHOD} (what the grapher serves) ACC {ours['acc']:.1f}% "
+              f"(runs {[round(a, 1) for a in ours['acc_runs']]}), rws-weighted {offline['rws-weighted']['acc']:.1f}%, "
               f"k-means ACC {offline['kmeans']['acc']:.1f}%")
         print(f"live ACC {np.mean(live_acc):.1f}% (runs {[round(a, 1) for a in live_acc]}); difference live - offline "
-              f"(rws-weighted, mean over the same seeds): {np.mean(live_acc) - offline['rws-weighted']['acc']:+.1f} points")
+              f"({DEFAULT_METHOD}, mean over the same seeds): {np.mean(live_acc) - ours['acc']:+.1f} points")
         report["offline"] = offline
     if args.json:
         with open(args.json, "w") as f:

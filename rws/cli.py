@@ -55,7 +55,7 @@ def cmd_synth(args) -> int:
 def add_eval_parser(sub) -> None:
     from rws.params import MethodParams
     from services.featurizer.featurize import FeaturizerParams
-    from services.grapher.params import GraphParams
+    from services.grapher.params import GraphParams, PartitionParams
     from services.recorder.datasets import dataset_names
     from services.tracker.live import LiveTrackParams
     from services.trainer.params import TrainParams
@@ -87,17 +87,19 @@ def add_eval_parser(sub) -> None:
     add_params(p, GraphParams, only=EVAL_GRAPH)
     add_params(p, MethodParams, only=EVAL_METHODS)
     add_params(p, TrainParams, only=EVAL_TRAIN)
+    add_params(p.add_argument_group("the default method's sequence partition"), PartitionParams)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def _eval_options(args):
     from rws.experiment import EvalOptions
     from rws.params import MethodParams
-    from services.grapher.params import GraphParams
+    from services.grapher.params import GraphParams, PartitionParams
     from services.trainer.params import TrainParams
     methods = params_from_args(MethodParams, args, only=EVAL_METHODS,
                                base=MethodParams(graph=params_from_args(GraphParams, args, only=EVAL_GRAPH),
-                                                 train=params_from_args(TrainParams, args, only=EVAL_TRAIN)))
+                                                 train=params_from_args(TrainParams, args, only=EVAL_TRAIN),
+                                                 partition=params_from_args(PartitionParams, args)))
     modes = ("given", "auto") if args.seg == "both" else (args.seg,)
     return EvalOptions(segmentations=modes, seeds=tuple(range(args.seeds)), n_categories=args.categories,
                        extractor=args.extractor, methods=methods, min_sequence_length=args.min_sequence_length,

@@ -164,3 +164,19 @@ def test_eval_categories_takes_a_positive_int_or_auto(tiny_recording, tmp_path, 
     assert _eval_options(build_parser().parse_args(["eval", "x.mcap"])).n_categories is None
     with pytest.raises(SystemExit):
         build_parser().parse_args(["eval", "x.mcap", "--categories", "0"])
+
+
+def test_eval_on_a_slice_of_the_real_dev_set_estimates_k_and_scores_every_method(fruits360, tmp_path):
+    out = tmp_path / "fruits.json"
+    assert main(["eval", fruits360, "--dataset", "rgbd-object", "--stride", "4", "--seg", "given", "--seeds", "1",
+                 "--categories", "auto", "--triplets", "1000", "--epochs", "1", "--json", str(out), "--quiet",
+                 "--no-cache"]) == 0
+    results = json.loads(out.read_text())
+    given = results["modes"]["given"]
+    assert given["n_sequences"] == 66 and given["n_masks"] == 66 * 6     # 66 videos, every 4th of 24 frames
+    categories = given["categories"]
+    assert categories["true"] == 5 and categories["used"] == "auto"
+    assert len(categories["estimated"]) == 1 and 3 <= categories["estimated"][0] <= 11
+    assert set(given["methods"]) == set(METHODS)
+    for scores in given["methods"].values():
+        assert 0 <= scores["acc"]["mean"] <= 100 and -1 <= scores["ari"]["mean"] <= 1 and 0 <= scores["nmi"]["mean"] <= 1
