@@ -135,3 +135,15 @@ def test_run_methods_estimates_k_when_asked():
                                estimated=estimated)
     assert estimated == [3, 3]
     assert scores["features-sequence-spectral"]["acc"]["mean"] == 100.0
+
+
+def test_label_masks_is_one_seam_for_both_labellings():
+    from services.grapher.labels import category_labels, label_masks
+    feats, seq, cat = _blob_sequences(3, 6, 4, seed=3)
+    per_mask = label_masks(feats, seq, 3, seed=0, method="mask-kmeans")
+    assert np.array_equal(per_mask, category_labels(feats, 3, seed=0))
+    by_sequence = label_masks(feats, seq, 3, seed=0)            # the default: sequence-spectral
+    assert all(len(set(by_sequence[seq == s])) == 1 for s in np.unique(seq))   # one label per sequence
+    assert _same_partition(by_sequence, cat)
+    with pytest.raises(ValueError, match="unknown labelling"):
+        label_masks(feats, seq, 3, method="dbscan")
