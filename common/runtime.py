@@ -125,24 +125,38 @@ def limit_threads(n: int, uses_torch: bool = False) -> None:
 
 
 def run_service(name: str, build_parser: Callable[[], argparse.ArgumentParser], wiring: Callable,
-                argv: list[str] | None = None, *, uses_torch: bool = False) -> int:
+                argv: list[str] | None = None, *, uses_torch: bool = False,
+                prepare: Callable[[argparse.Namespace], object] | None = None) -> int:
     """Every service's main: parse the flags, open the Service, build the stage's wiring, run until stopped.
 
     ``wiring(service, args)`` declares the stage's subscribers and jobs. A
     :class:`common.params.ConfigError` it raises (flags that cannot be used
     as given, such as flags that differ from the saved state) is logged and
-    the process exits with code 2.
+    the process exits with code 2. ``prepare(args)``, if given, runs before
+    the session opens (a service waits for its router for ever, so what can
+    fail without the network, such as opening the recorder's source, fails
+    first) and its result is passed on: ``wiring(service, args, prepared)``.
+    A wiring with a ``run_to_end()`` method is a source that streams and
+    ends (the recorder): it is run instead of the message loop.
     """
     from common.params import ConfigError
     args = build_parser().parse_args(argv)
+    prepared = prepare(args) if prepare is not None else None
     service = Service(name, args, uses_torch=uses_torch)
     try:
-        wiring(service, args)
+        stage = wiring(service, args) if prepare is None else wiring(service, args, prepared)
     except ConfigError as exc:
         log.error("%s cannot start: %s", name, exc)
         service.close()
         return 2
-    service.run()
+    if not hasattr(stage, "run_to_end"):
+        service.run()
+        return 0
+    service.install_signal_handlers()
+    try:
+        stage.run_to_end()
+    finally:
+        service.close()
     return 0
 
 

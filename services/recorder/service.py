@@ -29,7 +29,7 @@ import zenoh
 from common.keys import check_chunk
 from common.messages import encode_frame, encode_ground_truth
 from common.recording import RecordingInfo, iter_recording, read_info
-from common.runtime import VIDEO_END_CACHE, Service, add_service_arguments
+from common.runtime import VIDEO_END_CACHE, Service, add_service_arguments, run_service
 from common.types import Frame, GroundTruth
 from common.wire import VideoEnd, append_trace, decode_tracks, encode_video_end
 from services.recorder.capture import Capture
@@ -178,24 +178,31 @@ class Streamer:
                                cache=VIDEO_END_CACHE).put(encode_video_end(end))
 
 
+class RecorderWiring:
+    """The recorder streams its source once and ends (``run_to_end``), unlike the stages that serve for ever."""
+
+    def __init__(self, service: Service, args: argparse.Namespace,
+                 source: tuple[Iterator[tuple[Frame, GroundTruth | None]], RecordingInfo]):
+        self.service, self.args = service, args
+        self.frames, info = source
+        self.capture = Capture(args.record, info) if args.record else None
+        self.streamer = Streamer(service, args)
+
+    def run_to_end(self) -> None:
+        try:
+            self.service.ready()
+            sent = self.streamer.stream(self.frames, self.capture)
+            log.info("streamed %d frames", sent)
+            # the session's queues still hold the last frames and markers: give them a moment to leave
+            self.service.stopping.wait(self.args.linger)
+        finally:
+            if self.capture is not None:
+                self.capture.close()
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    frames, info = open_source(args)
-    service = Service("recorder", args)
-    service.install_signal_handlers()
-    capture = Capture(args.record, info) if args.record else None
-    try:
-        streamer = Streamer(service, args)
-        service.ready()
-        sent = streamer.stream(frames, capture)
-        log.info("streamed %d frames", sent)
-        # the session's queues still hold the last frames and markers: give them a moment to leave
-        service.stopping.wait(args.linger)
-    finally:
-        if capture is not None:
-            capture.close()
-        service.close()
-    return 0
+    # the source is opened before connecting, so a wrong path fails at once instead of after the router is found
+    return run_service("recorder", build_parser, RecorderWiring, argv, prepare=open_source)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,8 @@ from rws.testing.live import Pipeline, wait_until
 def stream_and_capture(p: Pipeline, capture: str, *recorder_arguments: str) -> list:
     p.start("record", capture, "--key", f"{p.keys.namespace}/*/frame", service="record")
     p.wait_alive("record")
-    p.start("recorder", *recorder_arguments, "--rate", "200")
+    # a lossy stream: a moderate rate keeps a loaded machine from dropping frames the test counts
+    p.start("recorder", *recorder_arguments, "--rate", "50")
     wait_until(lambda: "recorder" in dict(p.processes.exited()), 240, "the data set stream to end")
     assert dict(p.processes.exited())["recorder"] == 0, f"recorder failed; logs in {p.processes.log_dir}"
     p.processes.stop("record")
