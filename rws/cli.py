@@ -61,8 +61,9 @@ def add_eval_parser(sub) -> None:
     from services.trainer.params import TrainParams
     p = sub.add_parser("eval", help="run the paper's experiment on a recording and write its tables",
                        description="Segment, track and featurize a recording, then compare features + k-means, "
-                                   "tracking, transitive invariance and our random-walk variants (Table I) "
-                                   "and the sequence-matching methods (Table II).")
+                                   "DEC, DeepCluster, tracking, transitive invariance, the paper's random-walk "
+                                   "variants and ours, the default (Table I), and the sequence-matching methods "
+                                   "(Table II).")
     p.add_argument("source", metavar="PATH",
                    help="MCAP recording made by `rws synth` or `rws record`, or with --dataset a data set folder")
     p.add_argument("--dataset", choices=dataset_names(),
