@@ -251,9 +251,10 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     if not rows:
         reasons = "; ".join(f"{n} {reason}" for reason, n in skipped.items())
         hint = ""
-        if skipped.get(f"sequences shorter than {shortest} frames") and len(skipped) == 1:
-            hint = (f": every tracked sequence had fewer than {shortest} frames (a video of one frame makes no "
-                    "sequence; see --min-sequence-length)")
+        short = skipped.get(f"sequences shorter than {shortest} frames")
+        if short and len(skipped) == 1:
+            hint = (f": all {short} tracked sequences had fewer than {shortest} frames (a video of one frame makes "
+                    "no sequence; see --min-sequence-length)")
         raise NoMasksError(f"no usable mask sequence in {n_frames} frames with {segmentation} segmentation"
                            + (hint or (f" (skipped: {reasons})" if reasons else "")))
     table = np.array(rows, dtype=np.int64)

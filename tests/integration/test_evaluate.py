@@ -38,14 +38,14 @@ def test_given_segmentation_gives_one_sequence_per_turntable_video(tiny_recordin
 
 def test_short_sequences_are_skipped_and_counted(tiny_recording):
     # no five-frame video reaches six frames, so nothing is usable, and the error says why
-    with pytest.raises(NoMasksError, match="'sequences shorter than 6 frames': 12"):
+    with pytest.raises(NoMasksError, match="all 12 tracked sequences had fewer than 6 frames"):
         collect_masks(iter_recording(tiny_recording), "given", make_extractor("hog-color"), min_sequence_length=6)
 
 
 def test_default_minimum_track_drops_short_tracks_but_keeps_a_data_sets_own_videos(tiny_recording):
     # five-frame videos: shorter than MIN_TRACK_LENGTH as IoU tracks, long enough as per-object videos
     assert MIN_TRACK_LENGTH > 5
-    with pytest.raises(NoMasksError, match=f"shorter than {MIN_TRACK_LENGTH} frames"):
+    with pytest.raises(NoMasksError, match=f"fewer than {MIN_TRACK_LENGTH} frames"):
         collect_masks(iter_recording(tiny_recording), "given", make_extractor("hog-color"))
     masks = collect_masks(iter_recording(tiny_recording), "given", make_extractor("hog-color"), track_by_instance=True)
     assert len(masks.sequence_ids) == 12 and len(masks.features) == 60
@@ -140,8 +140,7 @@ def test_eval_on_a_published_layout_in_both_modes(rendered_turntable, tmp_path, 
     assert auto["segmentation"]["n_frames"] == 32 and auto["segmentation"]["n_gt"] == 32
     assert auto["segmentation"]["recall"] > 0.5
     for mode in (given, auto):
-        assert set(mode["methods"]) == {"kmeans", "tracking", "transitive", "rws-binary", "rws-weighted",
-                                        "rws-standard-triplet"}
+        assert set(mode["methods"]) == set(METHODS)      # the paper's six rows and the four added since
 
 
 def test_weighted_graph_beats_kmeans_end_to_end(tmp_path):
