@@ -351,6 +351,22 @@ class Processes:
         return [(n, c.returncode) for n, c in self.children.items() if c.poll() is not None]
 
 
+class SettleWatch:
+    """Tells, from the grapher's status replies, when the labels have settled: the stream went quiet, the
+    grapher drew its fresh batch on the settled graph, and the labels now come from a model trained after
+    that (the trainer's fresh Gamma), so they will not change until new sequences come."""
+
+    def __init__(self) -> None:
+        self.settled = False
+
+    def update(self, info: dict) -> bool:
+        """True once, at the first status that shows settled labels; False before and after."""
+        if self.settled or not info.get("settled") or info.get("settled_on_model") is None:
+            return False
+        self.settled = (info.get("labels_model_version") or 0) > info["settled_on_model"]
+        return self.settled
+
+
 def wait_alive(session, keys: Keys, services, timeout: float, processes: Processes | None = None) -> None:
     """Block until every named service holds a liveliness token; RuntimeError on timeout or a dead child."""
     deadline = time.monotonic() + timeout
@@ -403,8 +419,17 @@ def cmd_up(args) -> int:
         session.declare_subscriber(keys.label_events, lambda s: events.append(s.payload.to_bytes()))
         processes.start("recorder", SERVICE_MODULES["recorder"], client + ["--recording", recording, "--rate", args.rate])
         deadline = time.monotonic() + args.duration if args.duration else None
+        watch, next_status = SettleWatch(), time.monotonic()
         while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
             time.sleep(0.2)
+            if time.monotonic() >= next_status:
+                next_status = time.monotonic() + 3.0
+                grapher = [st for (name, _), st in service_status(session, keys, 1.0).items() if name == "grapher"]
+                if grapher and watch.update(grapher[0]["info"]):
+                    print(f"\n[{time.strftime('%H:%M:%S')}] labels settled (model "
+                          f"v{grapher[0]['info']['labels_model_version']}, K = {grapher[0]['info'].get('categories')}): "
+                          "the stream is quiet and they come from the model trained on the settled graph; they "
+                          "change again only with new sequences. Ctrl-C stops everything.", flush=True)
             dead = [(n, c) for n, c in processes.exited() if n != "recorder"]
             if dead:
                 print(f"stopped unexpectedly: {dead}; see {processes.log_dir}", file=sys.stderr)

@@ -138,6 +138,7 @@ class GrapherWiring:
         self._load_model()
         self.new_since_sample = 0
         self.settled = bool(extra.get("settled", False))   # a fresh batch was drawn on the graph as it stands
+        self.settled_on_model = 0      # the model version when the fresh batch was drawn
         self._estimate: tuple[int, int, bool] | None = None   # (K, sequences it saw, settled then) with --categories auto
         self.last_sample = self.last_refresh = self.last_snapshot = self.last_sequence = time.monotonic()
         self.dirty = self.labels_dirty = False
@@ -268,6 +269,8 @@ class GrapherWiring:
         self.batches += 1
         self.new_since_sample = 0
         self.settled = self.settled or fresh
+        if fresh:   # the labels have settled once they come from a model newer than this one
+            self.settled_on_model = self.model.version if self.model is not None else 0
         self.last_sample = time.monotonic()
         self.dirty = True
 
@@ -345,6 +348,7 @@ class GrapherWiring:
             "sequences": self.graph.n_sequences, "masks": self.graph.n_masks, "refits": self.graph.refits,
             "sequences_never_received": self.gaps.open_holes,
             "triplet_batches": self.batches, "settled": self.settled,
+            "settled_on_model": self.settled_on_model if self.settled else None,
             "model_version": self.model.version if self.model else 0,
             "labelled_sequences": len(table) if table else 0,
             "labels_model_version": table.model_version if table else None,

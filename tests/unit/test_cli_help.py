@@ -44,3 +44,12 @@ def test_zenoh_errors_lose_the_rust_source_path():
     from rws.live import zenoh_reason
     raw = RuntimeError("Timeout! at /root/.cargo/git/checkouts/zenoh-cc237f2570fab813/1b3a1b8/io/zenoh-transport/src/x.rs:42.")
     assert zenoh_reason(raw) == "Timeout!"
+
+
+def test_labels_count_as_settled_once_they_come_from_a_model_newer_than_the_fresh_batch():
+    from rws.live import SettleWatch
+    watch = SettleWatch()
+    assert not watch.update({"settled": False, "settled_on_model": None, "labels_model_version": 3})
+    assert not watch.update({"settled": True, "settled_on_model": 4, "labels_model_version": 4})  # fresh Gamma pending
+    assert watch.update({"settled": True, "settled_on_model": 4, "labels_model_version": 5})
+    assert not watch.update({"settled": True, "settled_on_model": 4, "labels_model_version": 6})  # said once
