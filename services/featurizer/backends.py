@@ -61,7 +61,7 @@ def resolve_backend(backend: str) -> str:
     if backend == AUTO:
         return next(b for b in SPEED_ORDER if installed(b))
     if not installed(backend):
-        extra = " (pip install 'rws[openvino]')" if backend == OPENVINO else ""
+        extra = " (pip install openvino)" if backend == OPENVINO else ""
         raise ValueError(f"backend {backend!r} is not installed{extra}")
     return backend
 
