@@ -11,6 +11,8 @@ are part of it. Run (one thread, as measured in the README):
     OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --sizes 1000 3000 --backend dense   # the crossover
     OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --sizes 1000 10000 100000 --dim 128 --incremental
     OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --relabel --sizes 10000 100000 --dim 128
+    OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --incremental --sizes 10000 --dim 128 \
+        --relabel-max 10000 --background-refresh-max 10000   # the worker's adds during a refresh
     OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --relabel --sizes 3000 --compare-dense
     OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --relabel --sizes 1000 2000 --compare-dense \
         --dense-partition-max-sequences 1   # the crossover
@@ -18,8 +20,15 @@ are part of it. Run (one thread, as measured in the README):
 ``--relabel`` times what a label refresh runs (IncrementalGraph.relabel: labels.label_masks with the default
 sequence partition, K = ``--categories`` (20), the features standing in for Gamma(Phi), then the majority per
 sequence and the renaming to the previous labels) and the estimate of K (partition.estimate_categories), on the
-same mixture without building the graph; ``--compare-dense`` also runs the dense partition on the same
-sequences and prints its time and the adjusted Rand index between the two.
+same mixture without building the graph; ``--background-refresh-max`` runs the live grapher's refresh off
+its worker thread (services.grapher.service.compute_labels on IncrementalGraph.label_inputs, on its own thread
+as GrapherWiring.refresh_labels starts it) while the main thread does what the worker does meanwhile: add
+sequences one by one and sample a batch every ``--sample-every``, until the refresh is done; it prints how many
+were added, how long each add and each batch took (the longest of those is the longest an arriving sequence
+waits; a refresh on the worker thread made it wait the whole refresh), and whether the labels equal
+IncrementalGraph.relabel's on the same masks (with ``--relabel-max`` at that size too); ``--compare-dense``
+also runs the dense partition on the same sequences and prints its time and the adjusted Rand index between
+the two.
 
 (100,000 x 30 x 1280 float32 features alone are 15 GB, too much beside the graph on a 24 GB machine: the
 100k run uses 128-d features; the graph's own cost depends on d only in the k-means and W- steps.)
@@ -122,7 +131,51 @@ def incremental(n: int, args) -> dict:
         graph.relabel(graph.features, 20, seed=args.seed)
         result["relabel_s"] = time.perf_counter() - t
         result["peak_rss_gb"] = peak_gb()
+    if n <= args.background_refresh_max:
+        result.update(background_refresh(graph, n, args))
+        result["peak_rss_gb"] = peak_gb()
     return result
+
+
+def background_refresh(graph, n: int, args) -> dict:
+    """A label refresh on its own thread while this one adds sequences and samples, as the grapher's worker."""
+    import contextlib
+    from types import SimpleNamespace
+
+    from services.grapher.service import compute_labels, in_background
+    options = SimpleNamespace(seed=args.seed, kmeans_n_init=10, labelling="sequence-spectral")
+    pool, _ = mixture(args.refresh_pool, args.frames, args.dim, args.seed, first=n + args.adds)
+    synchronous = graph.labels   # relabel() on the same masks, if --relabel-max ran it
+    inputs = graph.label_inputs()
+    t0 = time.perf_counter()
+    future = in_background(lambda: compute_labels(inputs, None, args.categories, options,
+                                                  lambda job: contextlib.nullcontext()))
+    add_s, sample_s = [], []
+    while not future.done() and len(add_s) < args.refresh_pool:
+        i = len(add_s)
+        t = time.perf_counter()
+        graph.add([(f"during{i}", "cam0", f"d{i}", pool[i * args.frames:(i + 1) * args.frames])])
+        add_s.append(time.perf_counter() - t)
+        if args.sample_every and len(add_s) % args.sample_every == 0:
+            t = time.perf_counter()
+            graph.sample_triplets(args.triplets_per_batch, seed=args.seed + len(sample_s))
+            sample_s.append(time.perf_counter() - t)
+    k, labels = future.result()
+    refresh_s = time.perf_counter() - t0
+    t = time.perf_counter()
+    graph.install_labels(labels)
+    install_s = time.perf_counter() - t
+    steps = add_s + sample_s
+    return {"refresh_in_background_s": refresh_s, "install_s": install_s,
+            "refresh_sequences": inputs.n_sequences, "added_during_refresh": len(add_s),
+            "pool_exhausted": len(add_s) >= args.refresh_pool, "batches_during_refresh": len(sample_s),
+            "add_during_refresh_median_ms": 1e3 * float(np.median(add_s)) if add_s else None,
+            "add_during_refresh_max_ms": 1e3 * float(np.max(add_s)) if add_s else None,
+            "batch_during_refresh_max_s": float(np.max(sample_s)) if sample_s else None,
+            "longest_worker_step_s": float(np.max(steps)) if steps else None,
+            "labels_equal_relabel": None
+            if synchronous is None or len(synchronous.sequence_labels) != inputs.n_sequences else bool(np.array_equal(graph.labels.sequence_labels, synchronous.sequence_labels)
+                      and np.array_equal(graph.labels.mask_labels, synchronous.mask_labels))}
 
 
 def relabel(n: int, args) -> dict:
@@ -171,6 +224,16 @@ def main() -> None:
     parser.add_argument("--adds", type=int, default=20, help="single sequences added and timed (incremental)")
     parser.add_argument("--relabel-max", type=int, default=0,
                         help="also time one label refresh at sizes up to this (incremental)")
+    parser.add_argument("--background-refresh-max", type=int, default=0,
+                        help="also run one label refresh off the worker thread at sizes up to this, adding "
+                             "sequences and sampling meanwhile (incremental)")
+    parser.add_argument("--sample-every", type=int, default=20,
+                        help="--background-refresh-max: sample a batch after this many adds (0: never), as the "
+                             "grapher's --sample-every")
+    parser.add_argument("--triplets-per-batch", type=int, default=2000,
+                        help="--background-refresh-max: triplets per batch, as the grapher's")
+    parser.add_argument("--refresh-pool", type=int, default=5000,
+                        help="--background-refresh-max: at most this many sequences added during the refresh")
     parser.add_argument("--relabel", action="store_true",
                         help="a label refresh and the estimate of K on the mixture instead (no graph)")
     parser.add_argument("--categories", type=int, default=20, help="K of the label refresh (--relabel)")

@@ -35,7 +35,10 @@ Category labels: embed every mask with the latest projection, label the masks
 with the offline ``label_masks`` (by default the sequence partition of rws
 eval's default method: each mask takes its sequence's label), majority per
 sequence, and rename the clusters to agree best with the previous refresh
-(``stable_relabel``), so a category id keeps its meaning. Above
+(``stable_relabel``), so a category id keeps its meaning. The live grapher
+splits this in two: ``partition_labels`` on ``label_inputs()`` (arrays fixed when
+the refresh starts, so it may run off the worker thread while sequences are
+added) and ``install_labels`` (the renaming, on the worker thread). Above
 PartitionParams.dense_partition_max_sequences sequences that partition is sparse
 too (a kNN graph from a neighbour search, its K leading eigenvectors by scipy
 lobpcg, k-means on the n x K rows): no n x n array (README, "The graph at scale").
@@ -161,6 +164,29 @@ class SequenceLabels:
 
     mask_labels: np.ndarray      # (n_masks,) int64, in arrival order
     sequence_labels: np.ndarray  # (n_sequences,) int64
+
+
+@dataclass(frozen=True)
+class LabelInputs:
+    """What a label refresh reads, as the graph stood when it started.
+
+    Views, not copies (the features are 1.5 GB at 100,000 sequences): a
+    GrowableRows only writes rows past its length, and when it reallocates the
+    old buffer stays with the views holding it, so these rows never change
+    while add() or refit() run beside the refresh.
+    """
+
+    features: np.ndarray        # (n_masks, d) float32
+    mask_sequence: np.ndarray   # (n_masks,) int64
+    n_sequences: int
+
+
+def partition_labels(embeddings: np.ndarray, mask_sequence: np.ndarray, n_sequences: int, n_categories: int,
+                     seed: int, n_init: int = 10, method: str = "sequence-spectral") -> SequenceLabels:
+    """K categories of the embedded masks (``method``: one of labels.LABELLINGS, as offline) and each sequence's
+    majority, in the labeller's own ids. Reads only its arguments, so it may run on another thread."""
+    masks = label_masks(embeddings, mask_sequence, n_categories, seed, method, n_init=n_init)
+    return SequenceLabels(masks, sequence_labels(masks, mask_sequence, n_sequences))
 
 
 class IncrementalGraph:
@@ -409,22 +435,31 @@ class IncrementalGraph:
         rows = self.mask_sequence[masks]
         return np.stack([rows, masks - starts[rows]], axis=1)
 
-    def relabel(self, embeddings: np.ndarray, n_categories: int, seed: int, n_init: int = 10,
-                method: str = "sequence-spectral") -> SequenceLabels:
-        """K categories from the embedded masks (``method``: one of labels.LABELLINGS, as offline), renamed to
-        agree with the previous refresh."""
-        if len(embeddings) != self.n_masks:
-            raise ValueError(f"{len(embeddings)} embeddings for {self.n_masks} masks")
-        masks = label_masks(embeddings, self.mask_sequence, n_categories, seed, method, n_init=n_init)
-        sequences = sequence_labels(masks, self.mask_sequence, self.n_sequences)
-        previous = np.full(self.n_sequences, -1, dtype=np.int64)
+    def label_inputs(self) -> LabelInputs:
+        """The masks and sequences as they stand, for a refresh that runs while the graph grows."""
+        return LabelInputs(self.features, self.mask_sequence, self.n_sequences)
+
+    def install_labels(self, fresh: SequenceLabels) -> SequenceLabels:
+        """Make ``fresh`` (labels of the first len(fresh.sequence_labels) sequences) the current labels, renamed
+        to agree with the previous refresh."""
+        n = len(fresh.sequence_labels)
+        previous = np.full(n, -1, dtype=np.int64)
         if self.labels is not None:
             previous[:len(self.labels.sequence_labels)] = self.labels.sequence_labels
         # masks do not vote (-1) but are renamed with the mapping the sequences choose
-        renamed = stable_relabel(np.concatenate([previous, np.full(len(masks), -1)]),
-                                 np.concatenate([sequences, masks]))
-        self.labels = SequenceLabels(renamed[self.n_sequences:], renamed[:self.n_sequences])
+        renamed = stable_relabel(np.concatenate([previous, np.full(len(fresh.mask_labels), -1)]),
+                                 np.concatenate([fresh.sequence_labels, fresh.mask_labels]))
+        self.labels = SequenceLabels(renamed[n:], renamed[:n])
         return self.labels
+
+    def relabel(self, embeddings: np.ndarray, n_categories: int, seed: int, n_init: int = 10,
+                method: str = "sequence-spectral") -> SequenceLabels:
+        """K categories from the embedded masks (``method``: one of labels.LABELLINGS, as offline), renamed to
+        agree with the previous refresh: partition_labels then install_labels, at once."""
+        if len(embeddings) != self.n_masks:
+            raise ValueError(f"{len(embeddings)} embeddings for {self.n_masks} masks")
+        return self.install_labels(partition_labels(embeddings, self.mask_sequence, self.n_sequences, n_categories,
+                                                    seed, n_init, method))
 
     # ------------------------------------------------------------ persistence
 

@@ -13,7 +13,11 @@ grapher is in an outage and does not settle (a fresh batch then would cost
 the trainer minutes for nothing); when the tracker is back, the quiet timer
 starts again, so what its cache replays comes first. Labels are refreshed
 when a new model version or new sequences arrived, at most every
-``--refresh-min-s``.
+``--refresh-min-s``. A refresh (the estimate of K when it is due, Gamma(Phi)
+and the partition: minutes at 100,000 sequences) runs on a thread of its own
+on the masks as they stood when it started, so the worker goes on adding
+sequences and sampling triplets meanwhile; the worker then installs and
+publishes its labels. Sequences that came during it wait for the next one.
 
 Persistence: every accepted sequence is appended to a journal before the
 next one is handled, the whole state is snapshotted every
@@ -36,7 +40,10 @@ import logging
 import os
 import re
 import sys
+import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -53,7 +60,7 @@ from common.streams import SourceGaps
 from common.wire import (LabelsEvent, LabelTable, ModelVersion, ClosedSequence, TripletBatch, decode_model,
                          decode_sequence, encode_labels, encode_labels_event, encode_triplets)
 from services.grapher.builder import GraphParams
-from services.grapher.incremental import IncrementalGraph
+from services.grapher.incremental import IncrementalGraph, LabelInputs, SequenceLabels, partition_labels
 from services.grapher.labels import LABELLINGS
 from services.grapher.partition import estimate_categories
 from services.grapher.queries import parse_parameters, select_rows
@@ -105,6 +112,44 @@ def _same_tracker(token: str, other: str) -> bool:
     def without_pid(key: str) -> str:
         return re.sub(r"-[0-9]+$", "", key)
     return token == other or without_pid(token) == without_pid(other)
+
+
+def in_background(job: Callable[[], object]) -> Future:
+    """``job()`` on a daemon thread: a stop does not wait for it (an unfinished label refresh is abandoned)."""
+    future: Future = Future()
+
+    def run() -> None:
+        try:
+            future.set_result(job())
+        except BaseException as exc:   # whatever happens, the future completes: the next refresh waits on it
+            future.set_exception(exc)
+
+    threading.Thread(target=run, name="label refresh", daemon=True).start()
+    return future
+
+
+def compute_labels(inputs: LabelInputs, projection, k: int | None, args: argparse.Namespace,
+                   timed) -> tuple[int, SequenceLabels]:
+    """(K, labels in the labeller's ids) of ``inputs``; K estimated first when ``k`` is None. Off the worker
+    thread: it reads only its arguments (``timed`` is the service's, which locks)."""
+    if k is None:
+        with timed("estimate categories"):
+            k, _ = estimate_categories(inputs.features, inputs.mask_sequence, seed=args.seed)
+    with timed("refresh labels"):
+        embeddings = embed(projection, inputs.features) if projection is not None else inputs.features
+        return int(k), partition_labels(embeddings, inputs.mask_sequence, inputs.n_sequences, int(k), args.seed,
+                                        args.kmeans_n_init, args.labelling)
+
+
+@dataclass
+class RunningRefresh:
+    """A label refresh in flight: its outcome, and what it started from that the worker needs afterwards."""
+
+    future: Future          # of compute_labels
+    n_sequences: int
+    model_version: int      # of the projection it embeds with
+    estimating: bool        # K is estimated in it
+    settled: bool           # the stream was settled when it started (kept with the estimate)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -169,7 +214,8 @@ class GrapherWiring:
         self.trackers_alive: set[str] = set()
         self.trackers_lost: dict[str, float] = {}    # token key -> when it went away (monotonic)
         self.outages = 0
-        self.dirty = self.labels_dirty = False
+        self.dirty = False
+        self.refreshing: RunningRefresh | None = None
         # the table of the last refresh and its encoded unfiltered replies by (camera or None, with masks):
         # the whole table encoded at the refresh, the others at their first get (a 100,000-sequence table
         # takes tens of ms to select and encode, every get after the first only its transfer)
@@ -177,6 +223,10 @@ class GrapherWiring:
         if self.graph.labels is not None:
             self._publish_table(extra.get("refreshed_at", time.time()), extra.get("labels_model_version", 0),
                                 int(extra.get("n_categories") or int(self.graph.labels.sequence_labels.max()) + 1))
+        # labels older than the graph or the model (a refresh abandoned by the last stop) are refreshed again
+        table = self.published[0] if self.published is not None else None
+        self.labels_dirty = (self.graph.n_sequences > (len(table) if table else 0)
+                             or (self.model.version if self.model else 0) > (table.model_version if table else 0))
         self.journal = Journal(journal_path)
         replayed = 0
         for record in self.journal.replay():
@@ -297,7 +347,10 @@ class GrapherWiring:
                     with self.service.timed("refit on quiet"):
                         self.graph.refit()
                 self.sample(a.settle_triplets, fresh=True)
-        if self.labels_dirty and now - self.last_refresh >= a.refresh_min_s and self.categories() is not None:
+        if self.refreshing is not None and self.refreshing.future.done():
+            self.install_refresh()
+        if (self.refreshing is None and self.labels_dirty and now - self.last_refresh >= a.refresh_min_s
+                and (self.categories() is not None or self.estimate_due())):
             self.refresh_labels()
         if self.dirty and now - self.last_snapshot >= a.snapshot_every_s:
             self.snapshot()
@@ -354,45 +407,58 @@ class GrapherWiring:
             return 0
 
     def categories(self) -> int | None:
-        """K for the next refresh: the flag's number, or the estimate (None while too few sequences for either).
-
-        The estimate (services.grapher.partition.estimate_categories, on Phi,
-        exactly as rws eval --categories auto) costs seconds on hundreds of
-        sequences, so it is kept until the sequences grew by a fifth or the
-        stream settled.
-        """
+        """K for the next refresh if known now: the flag's number or the kept estimate (None while too few
+        sequences for either, or while the estimate is due: the refresh then makes it, see estimate_due)."""
         n = self.graph.n_sequences
         if self.args.categories != "auto":
             return self.args.categories if n >= self.args.categories else None
-        if n < MIN_SEQUENCES_TO_ESTIMATE:
-            return None
-        stale = (self._estimate is None or n >= self._estimate[1] * 1.2
-                 or (self.settled and self._estimate[2] is False))
-        if stale:
-            with self.service.timed("estimate categories"):
-                k, _ = estimate_categories(self.graph.features, self.graph.mask_sequence, seed=self.args.seed)
-            self._estimate = (int(k), n, self.settled)
-            log.info("estimated K = %d from %d sequences", k, n)
-        return self._estimate[0]
+        return None if self._estimate is None or self.estimate_due() else self._estimate[0]
+
+    def estimate_due(self) -> bool:
+        """With --categories auto, whether the next refresh estimates K first.
+
+        The estimate (services.grapher.partition.estimate_categories, on Phi,
+        exactly as rws eval --categories auto) costs seconds to a minute, so it
+        is kept until the sequences grew by a fifth or the stream settled.
+        """
+        n = self.graph.n_sequences
+        if self.args.categories != "auto" or n < MIN_SEQUENCES_TO_ESTIMATE:
+            return False
+        return self._estimate is None or n >= self._estimate[1] * 1.2 or (self.settled and self._estimate[2] is False)
 
     def refresh_labels(self) -> None:
-        with self.service.timed("refresh labels"):
-            self._refresh_labels()
+        """Start a label refresh of the graph as it stands, off the worker thread (install_refresh ends it)."""
+        inputs, k, projection, timed = self.graph.label_inputs(), self.categories(), self.projection, self.service.timed
+        self.refreshing = RunningRefresh(
+            in_background(lambda: compute_labels(inputs, projection, k, self.args, timed)),
+            inputs.n_sequences, self.model.version if self.model is not None else 0, k is None, self.settled)
+        self.labels_dirty = False   # until a sequence or a model comes during the refresh: the next one takes it
 
-    def _refresh_labels(self) -> None:
-        k = self.categories()
-        features = self.graph.features
-        embeddings = embed(self.projection, features) if self.projection is not None else features
-        self.graph.relabel(embeddings, k, seed=self.args.seed, n_init=self.args.kmeans_n_init,
-                           method=self.args.labelling)
-        self._publish_table(time.time(), self.model.version if self.model is not None else 0, k)
-        table = self.published[0]
-        sizes = np.bincount(table.labels, minlength=k)
-        self.service.publisher("label_events", self.keys.label_events, reliable=True, cache=LABEL_EVENTS_CACHE).put(
-            encode_labels_event(LabelsEvent(table.model_version, table.refreshed_at, len(table),
-                                            table.n_categories, sizes.tolist())))
-        self.labels_dirty = False
+    def install_refresh(self) -> None:
+        """Install and publish a finished refresh's labels, on the worker thread; a failed one is logged, counted
+        and tried again after --refresh-min-s."""
+        refresh, self.refreshing = self.refreshing, None
         self.last_refresh = time.monotonic()
+        try:
+            k, labels = refresh.future.result()
+        except Exception as exc:
+            log.exception("the label refresh of %d sequences failed", refresh.n_sequences)
+            self.service.counters.reject("label_refresh", exc if isinstance(exc, ValueError)
+                                         else f"{type(exc).__name__}: {exc}")
+            self.labels_dirty = True
+            return
+        if refresh.estimating:
+            self._estimate = (k, refresh.n_sequences, refresh.settled)
+            log.info("estimated K = %d from %d sequences", k, refresh.n_sequences)
+        with self.service.timed("install labels"):
+            self.graph.install_labels(labels)
+            self._publish_table(time.time(), refresh.model_version, k)
+            table = self.published[0]
+            sizes = np.bincount(table.labels, minlength=k)
+            self.service.publisher("label_events", self.keys.label_events, reliable=True,
+                                   cache=LABEL_EVENTS_CACHE).put(
+                encode_labels_event(LabelsEvent(table.model_version, table.refreshed_at, len(table),
+                                                table.n_categories, sizes.tolist())))
         self.dirty = True
 
     def _publish_table(self, refreshed_at: float, model_version: int, n_categories: int) -> None:
@@ -410,6 +476,10 @@ class GrapherWiring:
             self._snapshot()
 
     def _snapshot(self) -> None:
+        # a finished refresh is installed first, so a stop does not lose it; one still running is abandoned (its
+        # thread is a daemon) and made again after a restart, since the saved labels then lag the graph
+        if self.refreshing is not None and self.refreshing.future.done():
+            self.install_refresh()
         table = self.published[0] if self.published is not None else None
         self.graph.save(self.state_path, {
             "gaps": self.gaps.state(), "extractor": self.extractor, "batches": self.batches,
@@ -435,7 +505,8 @@ class GrapherWiring:
             "labels_model_version": table.model_version if table else None,
             "categories": table.n_categories if table else None,
             "categories_estimated": self.args.categories == "auto",
-            "labels_refreshed_at": table.refreshed_at if table else None})
+            "labels_refreshed_at": table.refreshed_at if table else None,
+            "label_refresh_running": self.refreshing is not None})
 
     # ------------------------------------------------------------ queries (on Zenoh's thread)
 
