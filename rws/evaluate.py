@@ -280,11 +280,15 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
                   n_categories: int, params: MethodParams, seed: int, trained: dict | None = None) -> np.ndarray:
     """Category label of every mask under one compared method, for one seed.
 
-    ``trained`` (one dict per seed) keeps each trained Gamma(Phi): rws-sequence-spectral
-    clusters the very embedding rws-weighted trains (same triplets, same seed), so
-    with both in one run Gamma is trained once.
+    ``trained`` (one dict per seed) keeps each trained Gamma(Phi); with
+    ``--no-cancel-false-negatives`` rws-sequence-spectral clusters the very
+    embedding rws-weighted trains (same triplets, same seed), which is then
+    trained once.
     """
-    train = TrainParams(**{**asdict(params.train), "seed": seed})
+    # the paper's rows train as the paper does; only ours cancels false negatives (TrainParams says how)
+    ours = method == "rws-sequence-spectral"
+    train = TrainParams(**{**asdict(params.train), "seed": seed,
+                           "cancel_false_negatives": ours and params.train.cancel_false_negatives})
     n = params.n_triplets
     trained = {} if trained is None else trained
     if method == "kmeans":
@@ -308,11 +312,13 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
             train.loss = "standard"
     else:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    gamma = "rws-weighted" if method == "rws-sequence-spectral" else method
+    # without cancelling, ours clusters the very Gamma rws-weighted trains (same triplets, same seed): trained once
+    gamma = "rws-weighted" if ours and not train.cancel_false_negatives else method
     if gamma not in trained:
         trained[gamma] = _trained_embedding(masks, triplets, train, seed)
-    if method == "rws-sequence-spectral":
-        # ours: the paper's Gamma, then the sequences partitioned, each mask taking its sequence's label
+    if ours:
+        # ours: Gamma on the paper's weighted-graph triplets, false negatives cancelled in its second half, then
+        # the sequences partitioned, each mask taking its sequence's label
         return label_masks(trained[gamma], masks.sequence_index, n_categories, seed, "sequence-spectral",
                            partition=params.partition, graph_weights=graph.weights)
     return category_labels(trained[gamma], n_categories, seed=seed, n_init=params.kmeans_n_init)

@@ -86,6 +86,16 @@ def triplet_loss(anchor: torch.Tensor, positive: torch.Tensor, negative: torch.T
     return soft_triplet_loss(anchor, positive, negative, torch.ones(len(anchor)), margin)
 
 
+def false_negatives(anchor: torch.Tensor, positive: torch.Tensor, negative: torch.Tensor) -> torch.Tensor:
+    """(n,) bool: the negative lies closer to the anchor than the positive (the embeddings as they stand, no
+    gradient). The complement walk draws a negative of the anchor's own category about once in K; once Gamma has
+    learnt from the clean positives, such a negative tends to sit nearer than the positive (false-negative
+    cancellation, as in Huynh et al. 2022 for contrastive learning)."""
+    with torch.no_grad():
+        return (torch.linalg.vector_norm(anchor - negative, dim=1)
+                < torch.linalg.vector_norm(anchor - positive, dim=1))
+
+
 def new_projection(features: np.ndarray, params: TrainParams) -> Projection:
     """A seeded Gamma with input statistics (and PCA start) taken from ``features``."""
     if params.init not in ("pca", "random"):
@@ -128,9 +138,12 @@ def train_steps(model: Projection, features: np.ndarray, triplets: Triplets, par
         optimizer = torch.optim.SGD(model.parameters(), lr=params.lr, momentum=params.momentum,
                                     weight_decay=params.weight_decay)
     generator = torch.Generator().manual_seed(params.seed)
+    # false negatives are judged by Gamma itself, so only once it has trained for half the run (from the first
+    # epoch, it also dropped true hard negatives: -3.6 ACC on fruits360, -2.2 on the turntable)
+    cancel_from = params.epochs // 2 if params.cancel_false_negatives else params.epochs
     model.train()
     history = []
-    for _ in range(params.epochs):
+    for epoch in range(params.epochs):
         order = torch.randperm(len(a), generator=generator)
         total = 0.0
         for start in range(0, len(order), params.batch_size):
@@ -138,7 +151,10 @@ def train_steps(model: Projection, features: np.ndarray, triplets: Triplets, par
                 raise TrainingInterrupted(f"stopped after {len(history)} of {params.epochs} epochs")
             batch = order[start:start + params.batch_size]
             ea, ep, en = model(x[a[batch]]), model(x[p[batch]]), model(x[n[batch]])
-            loss = soft_triplet_loss(ea, ep, en, c[batch], params.alpha).mean()
+            losses = soft_triplet_loss(ea, ep, en, c[batch], params.alpha)
+            if epoch >= cancel_from:
+                losses = losses * ~false_negatives(ea, ep, en)
+            loss = losses.mean()
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()

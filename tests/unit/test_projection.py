@@ -3,8 +3,8 @@ import pytest
 import torch
 
 from common.types import Triplets
-from services.trainer.projection import (Projection, TrainParams, embed, new_projection, soft_triplet_loss,
-                                         train_projection, triplet_loss)
+from services.trainer.projection import (Projection, TrainParams, embed, false_negatives, new_projection,
+                                         soft_triplet_loss, train_projection, train_steps, triplet_loss)
 
 
 def test_soft_loss_by_hand():
@@ -52,3 +52,34 @@ def test_bad_confidence_is_refused():
     with pytest.raises(ValueError, match="confidences"):
         train_steps(model, x, Triplets(np.array([0]), np.array([1]), np.array([2]), np.array([np.nan])),
                     TrainParams())
+
+
+def test_false_negatives_by_hand():
+    a = torch.zeros(3, 2)
+    p = torch.tensor([[3.0, 4.0], [1.0, 0.0], [0.0, 2.0]])    # distance 5, 1, 2
+    n = torch.tensor([[0.0, 1.0], [0.0, 10.0], [2.0, 0.0]])   # distance 1, 10, 2
+    # only a negative strictly nearer than its positive is a false negative
+    assert false_negatives(a, p, n).tolist() == [True, False, False]
+
+
+def test_cancelled_triplets_leave_the_second_half_of_training_unchanged():
+    # every negative is its anchor (distance 0), so every triplet is a false negative once cancelling starts
+    # (epoch 2 of 4); without momentum a step without loss changes nothing
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(40, 8)).astype(np.float32)
+    a = rng.integers(0, 40, 200)
+    t = Triplets(a, (a + rng.integers(1, 40, 200)) % 40, a, np.ones(200))   # a positive is never its anchor
+    runs = {}
+    for cancel in (False, True):
+        params = TrainParams(epochs=4, momentum=0.0, hidden_dim=16, out_dim=4, cancel_false_negatives=cancel)
+        model = new_projection(x, params)
+        first_half = TrainParams(**{**params.__dict__, "epochs": 2, "cancel_false_negatives": False})
+        half = new_projection(x, first_half)
+        train_steps(half, x, t, first_half)
+        _, history = train_steps(model, x, t, params)
+        runs[cancel] = (history, embed(model, x), embed(half, x))
+    history, full, half = runs[True]
+    assert history[0] > 0 and history[2:] == [0.0, 0.0]
+    assert np.array_equal(full, half)                       # epochs 3 and 4 left it as epoch 2 did
+    history, full, half = runs[False]
+    assert history[2] > 0 and not np.allclose(full, half)   # the paper's training goes on learning
