@@ -18,7 +18,7 @@ _positive_int = positive_int
 
 # rws eval's flags, generated from the stages' own parameter dataclasses (field names)
 EVAL_GRAPH = ("lam", "horizon", "n_global_clusters")
-EVAL_TRAIN = ("epochs", "alpha")
+EVAL_TRAIN = ("epochs", "alpha", "cancel_false_negatives")
 EVAL_METHODS = ("n_triplets",)
 
 
