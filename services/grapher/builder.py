@@ -134,22 +134,26 @@ def global_cluster_count(n_masks: int, params: GraphParams) -> int:
     return max(2, min(params.n_global_clusters, int(n_masks / params.min_masks_per_cluster)))
 
 
-def resolve_lambda(similarity: np.ndarray, distance: np.ndarray, params: GraphParams) -> float:
-    """The lambda of ``params``: the fixed value, or the one auto_lambda picks for this W+ and W-."""
+def resolve_lambda(similarity: np.ndarray, distance: np.ndarray, params: GraphParams,
+                   known_auto_lambda: float | None = None) -> float:
+    """The lambda of ``params``: the fixed value, or the one auto_lambda picks for this W+ and W- (given as
+    ``known_auto_lambda`` by a caller that keeps it up to date, the live graph)."""
     if params.lam == "auto":
         pick = auto_lambda_sparse if sparse.issparse(similarity) else auto_lambda
-        lam = pick(similarity, distance, params.target_degree)
+        lam = pick(similarity, distance, params.target_degree) if known_auto_lambda is None else known_auto_lambda
         return lam if np.isfinite(lam) else 1.0  # no two sequences share a cluster: every weight is 0 anyway
     if isinstance(params.lam, (int, float)) and params.lam > 0:
         return float(params.lam)
     raise ValueError(f"lam must be a positive number or 'auto', got {params.lam!r}")
 
 
-def combine_graph(similarity: np.ndarray, distance: np.ndarray, params: GraphParams) -> SequenceGraph:
-    """W, T^H and lambda from W+ and W- (also what the live grapher calls on its incremental W+ and W-).
+def combine_graph(similarity: np.ndarray, distance: np.ndarray, params: GraphParams,
+                  known_auto_lambda: float | None = None) -> SequenceGraph:
+    """W, T^H and lambda from W+ and W- (also what the live grapher calls on its incremental W+ and W-,
+    with the auto lambda it keeps up to date).
 
     Sparse W+ and W- (one common csr pattern) give a sparse graph."""
-    lam = resolve_lambda(similarity, distance, params)
+    lam = resolve_lambda(similarity, distance, params, known_auto_lambda)
     if sparse.issparse(similarity):
         weights = combine_sparse(similarity, distance, lam, binary=params.binary)
         return SequenceGraph(similarity, distance, weights,

@@ -482,6 +482,40 @@ def sparse_pair_graph(rows: np.ndarray, cols: np.ndarray, plus: np.ndarray, minu
     return _csr(r, c, np.concatenate([plus, plus]), n), _csr(r, c, np.concatenate([minus, minus]), n)
 
 
+def extend_pair_graph(similarity: sparse.csr_matrix, distance: sparse.csr_matrix, rows: np.ndarray,
+                      cols: np.ndarray, plus: np.ndarray, minus: np.ndarray,
+                      n: int) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
+    """sparse_pair_graph of the pairs behind ``similarity`` and ``distance`` (sorted csr, from sparse_pair_graph
+    or this function) plus new unordered pairs (rows < cols), each with cols >= the old size: the same matrices,
+    in O(entries) instead of a sort of all of them.
+
+    Why no sort is needed: a new pair (i, j) lands in an old row i after every old entry of that row (old
+    columns are below the old size, j is not), and the new rows hold only new pairs, sorted here among
+    themselves. The live graph adds pairs only this way: every new pair has a new sequence at its high end."""
+    old_n = similarity.shape[0]
+    cols = np.asarray(cols, dtype=np.int64)
+    if len(cols) and cols.min() < old_n:
+        raise ValueError(f"a new pair must involve a sequence at or above {old_n}, got one below")
+    fresh_plus, fresh_minus = sparse_pair_graph(np.asarray(rows, dtype=np.int64), cols, plus, minus, n)
+    old_counts = np.zeros(n, dtype=np.int64)
+    old_counts[:old_n] = np.diff(similarity.indptr)
+    fresh_counts = np.diff(fresh_plus.indptr)
+    indptr = np.concatenate([[0], np.cumsum(old_counts + fresh_counts)]).astype(np.int64)
+    # each old entry moves right by the new entries of the rows above it; each new one sits after its row's old ones
+    old_row = np.repeat(np.arange(old_n), old_counts[:old_n])
+    old_at = np.arange(len(old_row)) + (indptr[old_row] - similarity.indptr[old_row])
+    fresh_row = np.repeat(np.arange(n), fresh_counts)
+    fresh_at = np.arange(len(fresh_row)) + (indptr[fresh_row] + old_counts[fresh_row] - fresh_plus.indptr[fresh_row])
+    indices = np.empty(indptr[-1], dtype=np.int64)
+    indices[old_at], indices[fresh_at] = similarity.indices, fresh_plus.indices
+
+    def merged(old: sparse.csr_matrix, fresh: sparse.csr_matrix) -> sparse.csr_matrix:
+        data = np.empty(indptr[-1])
+        data[old_at], data[fresh_at] = old.data, fresh.data
+        return sparse.csr_matrix((data, indices.copy(), indptr.copy()), shape=(n, n))   # nothing shared
+    return merged(similarity, fresh_plus), merged(distance, fresh_minus)
+
+
 def combine_sparse(similarity: sparse.csr_matrix, distance: sparse.csr_matrix, lam: float,
                    binary: bool = False) -> sparse.csr_matrix:
     """combine() on the candidate pattern: W = max(lam W+ - W-, 0) as csr with only W > 0 stored.
@@ -507,6 +541,15 @@ def auto_lambda_sparse(similarity: sparse.csr_matrix, distance: sparse.csr_matri
     kth smallest ratio among its candidates, which is at least the dense proposal: lambda can only grow,
     and a row has at most its candidates as neighbours.
     """
+    return lambda_from_row_ratios(*row_ratio_statistics(similarity, distance, target_degree))
+
+
+def row_ratio_statistics(similarity: sparse.csr_matrix, distance: sparse.csr_matrix,
+                         target_degree: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
+    """(kth, largest): per row of the candidate pattern, the kth smallest ratio W-/W+ over its entries with
+    W+ > 0 (k = ceil(target_degree)) and the largest such ratio; NaN where a row has fewer than k (or no)
+    such entries. What auto_lambda_sparse's median is taken over; rows are independent, so the live graph
+    recomputes only the rows its new pairs touched (``similarity``, ``distance`` may be a block of rows)."""
     n = similarity.shape[0]
     rows = np.repeat(np.arange(n), np.diff(similarity.indptr))
     positive = similarity.data > 0
@@ -515,28 +558,43 @@ def auto_lambda_sparse(similarity: sparse.csr_matrix, distance: sparse.csr_matri
     order = np.lexsort((ratio, rows))
     rows, ratio = rows[order], ratio[order]
     n_finite = np.bincount(rows, minlength=n)
-    starts = np.concatenate([[0], np.cumsum(n_finite)[:-1]])
+    starts = np.concatenate([[0], np.cumsum(n_finite)[:-1]]).astype(np.int64)
     kth = max(int(math.ceil(target_degree)), 1)
-    if np.any(n_finite >= kth):
-        proposals = ratio[starts[n_finite >= kth] + kth - 1]
-    elif np.any(n_finite > 0):
-        has = n_finite > 0
-        proposals = ratio[starts[has] + n_finite[has] - 1]
+    kth_ratio, largest = np.full(n, np.nan), np.full(n, np.nan)
+    enough, some = n_finite >= kth, n_finite > 0
+    kth_ratio[enough] = ratio[starts[enough] + kth - 1]
+    largest[some] = ratio[starts[some] + n_finite[some] - 1]
+    return kth_ratio, largest
+
+
+def lambda_from_row_ratios(kth_ratio: np.ndarray, largest: np.ndarray) -> float:
+    """lambda from row_ratio_statistics: the median of the rows' kth smallest ratios (of their largest where
+    no row has k), just above it so that a row's kth neighbour is in; inf where no row has a ratio."""
+    if np.any(np.isfinite(kth_ratio)):
+        proposals = kth_ratio[np.isfinite(kth_ratio)]
+    elif np.any(np.isfinite(largest)):
+        proposals = largest[np.isfinite(largest)]
     else:
         return float("inf")
     return float(max(np.median(proposals), 1e-12) * (1 + 1e-9))
 
 
 def sparse_transition_matrix(weights: sparse.csr_matrix) -> sparse.csr_matrix:
-    """transition_matrix() as csr: rows of W normalised; a sequence with no edge gets a self-loop."""
-    weights = sparse.csr_matrix(weights, dtype=np.float64)
+    """transition_matrix() as csr: rows of W normalised; a sequence with no edge gets a self-loop.
+
+    Linear in the stored entries (no sort: ``weights`` keeps its pattern), as the live grapher forms it
+    for every triplet batch."""
+    weights = sparse.csr_matrix(weights, dtype=np.float64, copy=True)
+    weights.sum_duplicates()   # canonical: sorted, no duplicates (a no-op for combine_sparse's output)
     n = weights.shape[0]
     sums = np.asarray(weights.sum(axis=1)).ravel()
-    isolated = np.flatnonzero(sums <= 0)
     rows = np.repeat(np.arange(n), np.diff(weights.indptr))
-    data = weights.data / np.where(sums <= 0, 1.0, sums)[rows]
-    return _csr(np.concatenate([rows, isolated]), np.concatenate([weights.indices, isolated]),
-                np.concatenate([data, np.ones(len(isolated))]), n)
+    transition = sparse.csr_matrix((weights.data / np.where(sums <= 0, 1.0, sums)[rows], weights.indices,
+                                    weights.indptr), shape=(n, n))
+    isolated = np.flatnonzero(sums <= 0)
+    if len(isolated):
+        transition = (transition + _csr(isolated, isolated, np.ones(len(isolated)), n)).tocsr()
+    return transition
 
 
 class SparseWalk:

@@ -56,8 +56,9 @@ from common.store import GrowableRows
 from common.types import Triplets
 from common.validation import check_features
 from services.grapher.builder import GraphParams, SequenceGraph, combine_graph, global_cluster_count, use_sparse
-from services.grapher.graph import (_nearest_centroid, _top_per_row, cluster_histograms, global_clusters,
-                                    pair_shared_cluster_counts, pair_viewpoint_distance, shared_cluster_candidates,
+from services.grapher.graph import (_nearest_centroid, _top_per_row, cluster_histograms, extend_pair_graph,
+                                    global_clusters, lambda_from_row_ratios, pair_shared_cluster_counts,
+                                    pair_viewpoint_distance, row_ratio_statistics, shared_cluster_candidates,
                                     shared_cluster_counts, sparse_pair_graph, viewpoint_centroids, viewpoint_distance)
 from services.grapher.labels import label_masks, sequence_labels, stable_relabel
 from services.grapher.sampling import mask_triplets, random_walk_triplets
@@ -96,13 +97,19 @@ class _Square:
 
 
 class _Pairs:
-    """W+ and W- of the sparse graph: unordered candidate pairs (i < j), in growable arrays."""
+    """W+ and W- of the sparse graph: unordered candidate pairs (i < j), in growable arrays.
+
+    The csr W+ and W- and each row's lambda statistics are kept between calls and brought up to date from
+    the pairs appended since (extend_pair_graph; the rows those pairs touch): at 100,000 sequences and 5.6
+    million pairs, sorting every pair again for each triplet batch took most of its 15-23 s."""
 
     def __init__(self, rows=None, cols=None, plus=None, minus=None):
         self.rows = GrowableRows((), np.int64, rows)
         self.cols = GrowableRows((), np.int64, cols)
         self.plus = GrowableRows((), np.float64, plus)
         self.minus = GrowableRows((), np.float64, minus)
+        self._built: tuple[int, int, sparse.csr_matrix, sparse.csr_matrix] | None = None   # (n, pairs, W+, W-)
+        self._ratios: tuple[int, int, float, np.ndarray, np.ndarray] | None = None  # (n, pairs, degree, stats)
 
     def append(self, rows, cols, plus, minus) -> None:
         for store, values in ((self.rows, rows), (self.cols, cols), (self.plus, plus), (self.minus, minus)):
@@ -112,7 +119,33 @@ class _Pairs:
         return self.rows.n
 
     def matrices(self, n: int) -> tuple[sparse.csr_matrix, sparse.csr_matrix]:
-        return sparse_pair_graph(self.rows.view, self.cols.view, self.plus.view, self.minus.view, n)
+        """Symmetric csr W+ and W- of all pairs (sparse_pair_graph's, bit for bit); callers must not change them."""
+        built = self._built
+        if built is not None and built[:2] == (n, len(self)):
+            return built[2], built[3]
+        fresh = slice(built[1], len(self)) if built is not None and built[0] <= n else None
+        if fresh is not None and np.all(self.cols.view[fresh] >= built[0]):
+            plus, minus = extend_pair_graph(built[2], built[3], self.rows.view[fresh], self.cols.view[fresh],
+                                            self.plus.view[fresh], self.minus.view[fresh], n)
+        else:
+            plus, minus = sparse_pair_graph(self.rows.view, self.cols.view, self.plus.view, self.minus.view, n)
+        self._built = (n, len(self), plus, minus)
+        return plus, minus
+
+    def ratio_statistics(self, n: int, target_degree: float) -> tuple[np.ndarray, np.ndarray]:
+        """row_ratio_statistics of matrices(n), recomputed only for the rows of pairs appended since the last call."""
+        plus, minus = self.matrices(n)
+        kept = self._ratios
+        if kept is None or kept[2] != target_degree or kept[0] > n or kept[1] > len(self):
+            stats = row_ratio_statistics(plus, minus, target_degree)
+        else:
+            fresh = slice(kept[1], len(self))
+            touched = np.unique(np.concatenate([self.rows.view[fresh], self.cols.view[fresh]]))
+            stats = tuple(np.concatenate([old, np.full(n - kept[0], np.nan)]) for old in kept[3:])
+            for whole, part in zip(stats, row_ratio_statistics(plus[touched], minus[touched], target_degree)):
+                whole[touched] = part
+        self._ratios = (n, len(self), target_degree, *stats)
+        return stats
 
 
 class _InvertedIndex:
@@ -419,7 +452,10 @@ class IncrementalGraph:
         if self.n_sequences < 2:
             raise ValueError(f"a graph needs at least 2 sequences, got {self.n_sequences}")
         if self.is_sparse:
-            return combine_graph(*self._pairs.matrices(self.n_sequences), self.params)
+            n = self.n_sequences
+            auto = (lambda_from_row_ratios(*self._pairs.ratio_statistics(n, self.params.target_degree))
+                    if self.params.lam == "auto" else None)
+            return combine_graph(*self._pairs.matrices(n), self.params, known_auto_lambda=auto)
         return combine_graph(self.similarity, self.distance, self.params)
 
     def sample_triplets(self, n_triplets: int, seed: int, positive_self: bool = True) -> tuple[Triplets, Triplets]:

@@ -6,6 +6,7 @@ from scipy import sparse
 
 from services.grapher.builder import GraphParams, build_graph, use_sparse
 from services.grapher.graph import (SparseWalk, auto_lambda, auto_lambda_sparse, cluster_histograms, combine,
+                                    extend_pair_graph, lambda_from_row_ratios, row_ratio_statistics, sparse_pair_graph,
                                     global_clusters, negative_distribution, neighbor_candidates,
                                     pair_viewpoint_distance, sequence_descriptors, shared_cluster_candidates,
                                     shared_cluster_counts, sparse_transition_matrix, transition_matrix,
@@ -220,6 +221,44 @@ def test_sparse_walk_rows_are_the_dense_power():
     walk = SparseWalk(sparse_transition_matrix(sparse.csr_matrix(w)), 3)
     assert np.allclose(walk.transition.toarray(), t, rtol=0, atol=1e-15)   # row sums in another order
     assert np.allclose(walk.rows(np.array([4, 0, 4])).toarray(), walk_distribution(t, 3)[[4, 0, 4]], atol=1e-15)
+
+
+def test_pairs_appended_to_a_pair_graph_give_the_graph_of_all_pairs():
+    rng = np.random.default_rng(3)
+    n_old, n = 30, 45
+    every = np.array([(i, j) for i in range(n) for j in range(i + 1, n) if rng.random() < 0.2])
+    old = every[:, 1] < n_old   # the live graph's order: each later pair has a new sequence at its high end
+    plus, minus = rng.random(len(every)), rng.random(len(every))
+    plus[::7] = 0.0   # explicit zeros stay in the pattern, as in sparse_pair_graph
+    base = sparse_pair_graph(every[old, 0], every[old, 1], plus[old], minus[old], n_old)
+    grown = extend_pair_graph(*base, every[~old, 0], every[~old, 1], plus[~old], minus[~old], n)
+    whole = sparse_pair_graph(every[:, 0], every[:, 1], plus, minus, n)
+    for got, want in zip(grown, whole):
+        assert got.shape == (n, n)
+        assert np.array_equal(got.indptr, want.indptr) and np.array_equal(got.indices, want.indices)
+        assert np.array_equal(got.data, want.data)
+    with pytest.raises(ValueError, match="at or above 30"):
+        extend_pair_graph(*base, np.array([1]), np.array([2]), np.ones(1), np.ones(1), n)
+
+
+def test_row_ratio_statistics_by_hand():
+    # ratios W-/W+: row 0 2/1, 1/1, 9/3 (sorted 1, 2, 3); rows 1 and 2 one each, their pair (1, 2) has W+ = 0
+    plus, minus = sparse_pair_graph(np.array([0, 0, 0, 1]), np.array([1, 2, 3, 2]), np.array([1.0, 1, 3, 0]),
+                                    np.array([2.0, 1, 9, 5]), 4)
+    kth, largest = row_ratio_statistics(plus, minus, target_degree=1.5)   # k = 2
+    assert kth[0] == 2.0 and np.all(np.isnan(kth[1:]))
+    assert np.array_equal(largest, [3.0, 2.0, 1.0, 3.0])
+    assert lambda_from_row_ratios(kth, largest) == pytest.approx(2.0)
+    assert lambda_from_row_ratios(np.full(4, np.nan), largest) == pytest.approx(2.5)   # median of the largest
+    assert lambda_from_row_ratios(np.full(2, np.nan), np.full(2, np.nan)) == float("inf")
+    assert auto_lambda_sparse(plus, minus, 1.5) == lambda_from_row_ratios(kth, largest)
+
+
+def test_a_sequence_without_edges_walks_to_itself():
+    w = sparse.csr_matrix(np.array([[0, 2, 0], [2, 0, 0], [0, 0, 0]], float))
+    t = sparse_transition_matrix(w)
+    assert np.array_equal(t.toarray(), [[0, 1, 0], [1, 0, 0], [0, 0, 1]])
+    assert np.array_equal(w.toarray()[2], [0, 0, 0])   # the input is left as it was
 
 
 def test_the_backend_is_chosen_by_size():

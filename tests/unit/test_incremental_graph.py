@@ -10,7 +10,8 @@ from common.streams import FrameGaps, SourceGaps
 from common.types import Segment, Triplets
 from common.wire import FeatureBatch, TripletBatch, decode_triplets, encode_triplets
 from services.grapher.builder import GraphParams, build_graph
-from services.grapher.graph import cluster_histograms, shared_cluster_counts, viewpoint_distance
+from services.grapher.graph import (auto_lambda_sparse, cluster_histograms, combine_sparse, shared_cluster_counts,
+                                    sparse_pair_graph, viewpoint_distance)
 from services.grapher.incremental import IncrementalGraph
 from services.grapher.queries import parse_parameters, select_rows
 from services.recorder.pacing import Pacer, parse_rate
@@ -402,3 +403,21 @@ def test_the_live_graph_turns_sparse_past_the_threshold_and_survives_a_restart(t
     seq, _ = back.sample_triplets(200, seed=1)
     again, _ = graph.sample_triplets(200, seed=1)
     assert np.array_equal(seq.positive, again.positive) and np.array_equal(seq.negative, again.negative)
+
+
+def test_the_kept_sparse_graph_equals_one_formed_from_every_pair_after_each_add():
+    graph = IncrementalGraph(SPARSE, refit_growth=10.0, seed=0)
+    items = sequences(60)
+    graph.add(items[:20])
+    assert graph.is_sparse
+    for start in (20, 23, 24, 40):   # batches of 3, 1, 16 and 20 sequences, the graph formed after each
+        graph.add(items[start:{20: 23, 23: 24, 24: 40, 40: 60}[start]])
+        kept = graph.graph()
+        pairs = graph._pairs
+        plus, minus = sparse_pair_graph(pairs.rows.view, pairs.cols.view, pairs.plus.view, pairs.minus.view,
+                                        graph.n_sequences)
+        for got, want in ((kept.similarity, plus), (kept.distance, minus)):
+            assert np.array_equal(got.indptr, want.indptr) and np.array_equal(got.indices, want.indices)
+            assert np.array_equal(got.data, want.data)
+        assert kept.lam == auto_lambda_sparse(plus, minus, SPARSE.target_degree)
+        assert (kept.weights != combine_sparse(plus, minus, kept.lam)).nnz == 0
