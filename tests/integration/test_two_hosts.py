@@ -8,7 +8,6 @@ no ``ip`` or ``unshare``). Every wait is on a condition with a generous deadline
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import time
 
 import pytest
