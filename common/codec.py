@@ -27,7 +27,7 @@ import numpy as np
 SCHEMA_VERSION = 1
 
 # dtypes accepted from outside; anything else is rejected rather than guessed.
-_ALLOWED_DTYPES = {"uint8", "uint16", "int32", "int64", "float32", "float64", "bool"}
+_ALLOWED_DTYPES = {"uint8", "uint16", "int8", "int16", "int32", "int64", "float32", "float64", "bool"}
 
 # Largest image a PNG / JPEG field may declare, in pixels per frame (width x
 # height; 4096 x 4096 = 16.8 Mpx, twice a 4K UHD frame). Checked on the image

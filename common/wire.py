@@ -413,15 +413,34 @@ class LabelTable:
                           mask_labels, self.n_total)
 
 
+_COMPACT_INTS = (np.int8, np.int16, np.int32, np.int64)
+
+
+def _pack_ints(values) -> dict:
+    """An integer array in the narrowest signed type that holds it: a label fits a byte, and at 100,000
+    sequences the mask labels were half of a 7.7 MB labels reply as int64."""
+    values = np.asarray(values, dtype=np.int64)
+    lo, hi = (int(values.min()), int(values.max())) if len(values) else (0, 0)
+    dtype = next(t for t in _COMPACT_INTS if np.iinfo(t).min <= lo and hi <= np.iinfo(t).max)
+    return pack_array(values.astype(dtype))
+
+
+def _unpack_ints(obj, name: str) -> np.ndarray:
+    """What _pack_ints made (or an int64 array of an older sender) as a new int64 array."""
+    array = unpack_array(obj, name, expect_ndim=1)
+    if array.dtype not in _COMPACT_INTS:
+        raise MessageError(f"{name}: expected signed integers, got dtype {array.dtype}", BAD_ARRAY)
+    return array.astype(np.int64)
+
+
 def encode_labels(table: LabelTable) -> bytes:
     return encode(LABELS_SCHEMA, {
         "model_version": int(table.model_version), "refreshed_at": float(table.refreshed_at),
         "n_categories": int(table.n_categories), "n_total": int(table.n_total),
         "sequence_ids": list(table.sequence_ids), "camera_ids": list(table.camera_ids),
-        "video_ids": list(table.video_ids), "labels": pack_array(np.asarray(table.labels, dtype=np.int64)),
-        "mask_counts": pack_array(np.asarray(table.mask_counts, dtype=np.int64)),
-        "mask_labels": None if table.mask_labels is None
-        else pack_array(np.asarray(table.mask_labels, dtype=np.int64))})
+        "video_ids": list(table.video_ids), "labels": _pack_ints(table.labels),
+        "mask_counts": _pack_ints(table.mask_counts),
+        "mask_labels": None if table.mask_labels is None else _pack_ints(table.mask_labels)})
 
 
 def decode_labels(payload: bytes) -> LabelTable:
@@ -429,9 +448,8 @@ def decode_labels(payload: bytes) -> LabelTable:
     ids = _str_list(m, "sequence_ids", LABELS_SCHEMA)
     cameras = _str_list(m, "camera_ids", LABELS_SCHEMA)
     videos = _str_list(m, "video_ids", LABELS_SCHEMA)
-    labels = unpack_array(m.get("labels"), f"{LABELS_SCHEMA}.labels", expect_ndim=1, expect_dtype="int64")
-    counts = unpack_array(m.get("mask_counts"), f"{LABELS_SCHEMA}.mask_counts", expect_ndim=1,
-                          expect_dtype="int64")
+    labels = _unpack_ints(m.get("labels"), f"{LABELS_SCHEMA}.labels")
+    counts = _unpack_ints(m.get("mask_counts"), f"{LABELS_SCHEMA}.mask_counts")
     if not len(ids) == len(cameras) == len(videos) == len(labels) == len(counts):
         raise MessageError(f"{LABELS_SCHEMA}: the per-sequence fields differ in length", INCONSISTENT)
     # at most one mask per frame of a video, so the sum over any table fits an int64
@@ -439,14 +457,13 @@ def decode_labels(payload: bytes) -> LabelTable:
         raise MessageError(f"{LABELS_SCHEMA}.mask_counts: counts must lie in [0, {MAX_INDEX}]", OUT_OF_RANGE)
     mask_labels = None
     if m.get("mask_labels") is not None:
-        mask_labels = unpack_array(m["mask_labels"], f"{LABELS_SCHEMA}.mask_labels", expect_ndim=1,
-                                   expect_dtype="int64")
+        mask_labels = _unpack_ints(m["mask_labels"], f"{LABELS_SCHEMA}.mask_labels")
         if len(mask_labels) != int(counts.sum()):
             raise MessageError(f"{LABELS_SCHEMA}.mask_labels: {len(mask_labels)} labels for "
                                f"{int(counts.sum())} masks", INCONSISTENT)
     return LabelTable(require(m, "model_version", int, LABELS_SCHEMA), require(m, "refreshed_at", float, LABELS_SCHEMA),
-                      require_count(m, "n_categories", LABELS_SCHEMA), ids, cameras, videos, np.array(labels),
-                      np.array(counts), None if mask_labels is None else np.array(mask_labels),
+                      require_count(m, "n_categories", LABELS_SCHEMA), ids, cameras, videos, labels, counts,
+                      mask_labels,
                       require_count(m, "n_total", LABELS_SCHEMA))
 
 

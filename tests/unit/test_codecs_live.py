@@ -117,6 +117,31 @@ def test_labels_select_and_round_trip():
     assert back.n_total == 3 and back.model_version == 3
 
 
+def test_labels_travel_in_the_narrowest_integer_type_and_old_int64_tables_still_decode():
+    import msgpack
+    from common.codec import pack_array
+    many = LabelTable(1, 0.0, 5, [f"s{i}" for i in range(1000)], ["c"] * 1000, ["v"] * 1000,
+                      np.arange(1000) % 5, np.full(1000, 3), np.arange(3000) % 5, 1000)
+    payload = encode_labels(many)
+    fields = msgpack.unpackb(payload, raw=False)
+    assert [fields[k]["dtype"] for k in ("labels", "mask_counts", "mask_labels")] == ["int8"] * 3
+    back = decode_labels(payload)
+    assert back.labels.dtype == back.mask_labels.dtype == back.mask_counts.dtype == np.int64
+    assert np.array_equal(back.labels, many.labels) and np.array_equal(back.mask_labels, many.mask_labels)
+    wide = LabelTable(1, 0.0, 2, ["a", "b"], ["c", "c"], ["v", "v"], np.array([-1, 300]), np.array([70000, 1]),
+                      None, 2)
+    fields = msgpack.unpackb(encode_labels(wide), raw=False)
+    assert fields["labels"]["dtype"] == "int16" and fields["mask_counts"]["dtype"] == "int32"
+    assert list(decode_labels(encode_labels(wide)).labels) == [-1, 300]
+    # a table as senders before this change wrote it (int64 everywhere) decodes to the same values
+    old = {**fields, **{k: pack_array(np.asarray(v, dtype=np.int64)) for k, v in
+                        (("labels", wide.labels), ("mask_counts", wide.mask_counts))}}
+    assert list(decode_labels(msgpack.packb(old, use_bin_type=True)).mask_counts) == [70000, 1]
+    floats = {**fields, "labels": pack_array(np.array([0.0, 1.0]))}
+    with pytest.raises(MessageError, match="labels: expected signed integers"):
+        decode_labels(msgpack.packb(floats, use_bin_type=True))
+
+
 def test_small_messages_and_traces():
     assert decode_video_end(encode_video_end(VideoEnd("cam0", "v", 9, 10))).last_index == 9
     update = TrackUpdate("cam0", "v", 2, ["v/0", ""], ["v/1"], 1)
