@@ -38,10 +38,12 @@ nothing changed.
 Elisseeff & Guyon, PSB 2002; Lange et al., Neural Computation 2004): for
 each candidate K, pairs of random 80 % subsamples of the sequences are
 clustered by k-means and the two partitions compared on the sequences they
-share (adjusted Rand index); K with the highest mean ARI is returned. A
-real category structure is reproduced by independent subsamples; splitting
-a category (K too large) or merging two (K too small) is arbitrary and
-changes from subsample to subsample. It runs on the sequence descriptors of
+share (adjusted Rand index). A real category structure is reproduced by
+independent subsamples, and splitting a category (K too large) is arbitrary
+and changes from subsample to subsample; merging two similar categories (K
+too small) is often as reproducible as keeping them apart, since the same two
+merge every time. So the K returned is the largest whose mean ARI is within
+one standard error (over the subsample pairs) of the highest mean ARI. It runs on the sequence descriptors of
 the generic features Phi, not of the trained Gamma: Gamma is trained to
 pull the views of one object together, so in Gamma space single instances
 become tight, stable clusters and every stability or eigengap criterion
@@ -214,6 +216,12 @@ def sequence_partition(embeddings: np.ndarray, sequence_index: np.ndarray, n_cat
 def clustering_stability(descriptors: np.ndarray, n_categories: int, seed: int = 0, n_pairs: int = 10,
                          fraction: float = 0.8, n_init: int = 3) -> float:
     """Mean ARI between k-means partitions of ``n_pairs`` pairs of random subsamples, on their overlap."""
+    return float(np.mean(stability_runs(descriptors, n_categories, seed, n_pairs, fraction, n_init)))
+
+
+def stability_runs(descriptors: np.ndarray, n_categories: int, seed: int = 0, n_pairs: int = 10,
+                   fraction: float = 0.8, n_init: int = 3) -> np.ndarray:
+    """(n_pairs,) the ARI of each subsample pair behind :func:`clustering_stability`."""
     z = np.asarray(descriptors, dtype=np.float64)
     n = len(z)
     size = max(n_categories + 1, int(round(fraction * n)))
@@ -228,7 +236,22 @@ def clustering_stability(descriptors: np.ndarray, n_categories: int, seed: int =
         c = KMeans(n_categories, n_init=n_init, random_state=seed * 1000 + 2 * b + 1).fit(z[second]).predict(
             z[shared])
         scores.append(adjusted_rand_score(a, c))
-    return float(np.mean(scores))
+    return np.array(scores)
+
+
+def most_stable_count(runs: dict[int, np.ndarray]) -> int:
+    """K from each candidate's per-pair ARIs: the largest K whose mean stability is within one standard error
+    (of the most stable K's mean) of the best.
+
+    Merging two similar categories is reproducible, so it is stable too, while splitting one is not: among
+    candidates whose stabilities the subsamples cannot tell apart, the largest is the one that merges
+    nothing (on the given-mask turntable 8, 9 and 10 were within 0.01-0.03 of each other and the maximum
+    picked 8 on three seeds of five)."""
+    means = {k: float(np.mean(v)) for k, v in runs.items()}
+    best = max(means, key=lambda k: (means[k], -k))
+    spread = np.asarray(runs[best], dtype=np.float64)
+    error = float(spread.std(ddof=1) / np.sqrt(len(spread))) if len(spread) > 1 else 0.0
+    return int(max(k for k, m in means.items() if m >= means[best] - error))
 
 
 def estimate_categories(features: np.ndarray, sequence_index: np.ndarray, seed: int = 0,
@@ -241,8 +264,9 @@ def estimate_categories(features: np.ndarray, sequence_index: np.ndarray, seed: 
     descriptors (:func:`sequence_descriptors`) are projected on their top
     ``pca_dim`` principal axes (an exact rotation when n_sequences <= pca_dim;
     it only makes the many k-means runs cheap) and
-    K = argmax over [min_categories, max_categories] of
-    :func:`clustering_stability` (ties: the smaller K), each from
+    K = the largest candidate in [min_categories, max_categories] whose
+    :func:`clustering_stability` is within one standard error of the highest
+    (:func:`most_stable_count`), each from
     ``n_pairs`` = 20 subsample pairs (10 left the curve noisy enough to jump
     to 18 on fruits360 for one seed). max_categories defaults to
     min(20, n_sequences // 6) (at least 2): a category should hold at least
@@ -265,6 +289,5 @@ def estimate_categories(features: np.ndarray, sequence_index: np.ndarray, seed: 
     centred = z - z.mean(axis=0)
     _, _, vt = np.linalg.svd(centred, full_matrices=False)
     z = centred @ vt[:min(pca_dim, len(vt))].T
-    scores = {k: (clustering_stability(z, k, seed, n_pairs) if k > 1 else 0.0) for k in range(low, top + 1)}
-    best = max(scores, key=lambda k: (scores[k], -k))
-    return int(best), scores
+    runs = {k: (stability_runs(z, k, seed, n_pairs) if k > 1 else np.zeros(n_pairs)) for k in range(low, top + 1)}
+    return most_stable_count(runs), {k: float(np.mean(v)) for k, v in runs.items()}

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from services.grapher.partition import (PartitionParams, clustering_stability, estimate_categories,
+from services.grapher.partition import (PartitionParams, clustering_stability, estimate_categories, most_stable_count,
                                         knn_affinity, sequence_descriptors, sequence_partition,
                                         spectral_embedding, spectral_partition)
 
@@ -147,3 +147,14 @@ def test_label_masks_is_one_seam_for_both_labellings():
     assert _same_partition(by_sequence, cat)
     with pytest.raises(ValueError, match="unknown labelling"):
         label_masks(feats, seq, 3, method="dbscan")
+
+
+def test_the_largest_count_within_one_standard_error_of_the_most_stable_is_chosen():
+    # K=3: mean 0.85, standard error std([.9, .9, .8, .8], ddof=1) / 2 = 0.0289, so anything >= 0.8211 ties
+    runs = {3: np.array([0.9, 0.9, 0.8, 0.8]), 4: np.array([0.83, 0.83, 0.83, 0.83]),
+            5: np.array([0.82, 0.82, 0.82, 0.82]), 6: np.array([0.5, 0.5, 0.5, 0.5])}
+    assert most_stable_count(runs) == 4
+    runs[5] = runs[5] + 0.002   # now 0.822: inside one standard error
+    assert most_stable_count(runs) == 5
+    # a perfectly stable best has no error: only equally perfect candidates tie, and the largest of them wins
+    assert most_stable_count({3: np.ones(4), 4: np.ones(4), 5: np.full(4, 0.99)}) == 4
