@@ -59,8 +59,8 @@ def first_frames(source: str, n: int, out: str) -> str:
 
 def stages_alone(recording: str, extractor_name: str, featurizer_threads: int) -> dict:
     """Frames per second of each per-frame stage run on its own, on the recording's frames."""
-    from services.featurizer.extractors import make_extractor
-    from services.featurizer.featurize import featurize
+    from common.threads import COMPUTE, apply_thread_policy
+    from services.featurizer.featurize import FeaturizerParams, extractor_from_params, featurize
     from services.segmenter.segment import segment_frame
     from services.tracker.live import LiveTracker
     from common.wire import FeatureBatch
@@ -69,8 +69,9 @@ def stages_alone(recording: str, extractor_name: str, featurizer_threads: int) -
     t0 = time.perf_counter()
     segments = [segment_frame(f) for f in frames]
     seg_s = time.perf_counter() - t0
-    extractor = make_extractor(extractor_name)
-    torch.set_num_threads(featurizer_threads)
+    # the featurizer service's own defaults: its backend (the fastest installed) with --threads featurizer_threads
+    apply_thread_policy(COMPUTE, featurizer_threads, uses_torch=True)
+    extractor = extractor_from_params(FeaturizerParams(extractor=extractor_name))
     featurize([(frames[0].color, s) for s in segments[0][:1]], extractor)   # warm-up, as the service's first frame
     t0 = time.perf_counter()
     features = [featurize([(f.color, s) for s in segs], extractor) if segs else np.zeros((0, extractor.dim), np.float32)
@@ -83,7 +84,7 @@ def stages_alone(recording: str, extractor_name: str, featurizer_threads: int) -
         tracker.update(FeatureBatch(f.camera_id, f.video_id, f.index, f.timestamp_ns, extractor.name, segs, feats), 0.0)
     track_s = time.perf_counter() - t0
     n = len(frames)
-    return {"frames": n, "masks": int(sum(len(s) for s in segments)),
+    return {"frames": n, "masks": int(sum(len(s) for s in segments)), "backend": getattr(extractor, "backend", None),
             "fps": {"segmenter": n / seg_s, "featurizer": n / feat_s, "tracker": n / track_s}}
 
 
@@ -261,7 +262,8 @@ def main() -> int:
     alone = stages_alone(recording, args.extractor, args.featurizer_threads)
     slowest = min(alone["fps"], key=alone["fps"].get)
     print(f"stages alone on {alone['frames']} frames ({alone['masks']} masks): "
-          + ", ".join(f"{k} {v:.1f} frames/s" for k, v in alone["fps"].items()) + f"; slowest: {slowest}", flush=True)
+          + ", ".join(f"{k} {v:.1f} frames/s" for k, v in alone["fps"].items()) + f"; slowest: {slowest}"
+          + (f" (featurizer backend {alone['backend']})" if alone["backend"] else ""), flush=True)
 
     runs = []
     for number, seed in enumerate(args.seeds):
