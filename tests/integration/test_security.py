@@ -103,14 +103,16 @@ def test_an_authenticated_robot_cannot_publish_a_model_or_triplets_nor_answer_la
     wait_until(lambda: grapher.put(ns.triplets, b"genuine") or triplets, TIMEOUT_S, "the grapher's triplets")
     grapher.declare_queryable(ns.labels_queryable, lambda q: labels_reply(q, 1))
     robot.declare_queryable(ns.labels_queryable, lambda q: labels_reply(q, 666))   # a fake grapher
-    genuine_models, genuine_triplets = len(models), len(triplets)
     for n in range(ATTEMPTS):
         robot.put(ns.model, model(10 ** 9 + n))
         robot.put(ns.triplets, b"forged triplets")
         robot.put(ns.sequences("robot2"), b"a sequence as another robot's camera")
     robot.put(ns.sequences(camera), b"marker")     # its own camera's key: allowed, and behind the attempts
     wait_until(lambda: own_camera, TIMEOUT_S, "the robot's own sequence (the marker)")
-    assert (len(models) - genuine_models, len(triplets) - genuine_triplets, len(other_camera)) == (0, 0, 0), \
+    # the forged payloads themselves are counted: a genuine put of the loops above may still land after them
+    forged_models = [m for m in models if m != b"genuine"]
+    forged_triplets = [t for t in triplets if t == b"forged triplets"]
+    assert (len(forged_models), len(forged_triplets), len(other_camera)) == (0, 0, 0), \
         f"accepted of {ATTEMPTS} each: models, triplets, other camera"
 
     client = session_as(secured, "client")
