@@ -30,8 +30,18 @@ IncrementalGraph.relabel's on the same masks (with ``--relabel-max`` at that siz
 also runs the dense partition on the same sequences and prints its time and the adjusted Rand index between
 the two.
 
-(100,000 x 30 x 1280 float32 features alone are 15 GB, too much beside the graph on a 24 GB machine: the
-100k run uses 128-d features; the graph's own cost depends on d only in the k-means and W- steps.)
+``--blocks S`` builds the offline graph from the mixture generated S sequences at a time
+(builder.build_graph_from_blocks: two passes over the blocks, one block's features held at a time), the way
+it is built from per-video feature caches that do not fit in memory together; S is rounded down to a multiple
+of the mixture's generator step (136 sequences at 30 frames), so the blocks are exactly the rows of the whole
+array. 100,000 x 30 x 1280 float32 features alone are 15 GB, too much beside the graph on a 24 GB machine, so
+the in-memory 100k run uses 128-d features (the graph's own cost depends on d only in the k-means and W-
+steps) and the 1280-d one needs ``--blocks``:
+
+    OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --sizes 100000 --dim 1280 --blocks 2048
+
+Its build_s includes generating every block twice (read_s, the time spent in read_block; build_s minus
+read_s is the build's own time), features_gb is one block's features.
 """
 from __future__ import annotations
 
@@ -56,7 +66,7 @@ def mixture(n: int, frames: int, dim: int, seed: int, categories: int = 20, view
     centres = rng.normal(size=(categories, dim)).astype(np.float32) * 2.0
     view_dirs = rng.normal(size=(categories, views, dim)).astype(np.float32) * 1.5
     out = np.empty((n * frames, dim), dtype=np.float32)
-    step = max(1, 4096 // max(frames, 1))
+    step = mixture_step(frames)
     for start in range(0, n, step):   # in blocks, so the generator's float64 temporaries stay small
         block = np.random.default_rng([seed, first + start])
         m = min(step, n - start)
@@ -69,27 +79,59 @@ def mixture(n: int, frames: int, dim: int, seed: int, categories: int = 20, view
     return out, np.repeat(np.arange(n), frames)
 
 
+def mixture_step(frames: int) -> int:
+    """Sequences per generator block of :func:`mixture` (each block's generator is seeded by its first
+    sequence): blocks of whole steps from a multiple of it, mixture(m, ..., first=start), are the rows of the
+    whole array."""
+    return max(1, 4096 // max(frames, 1))
+
+
+def block_plan(n: int, per_block: int, frames: int) -> list[tuple[int, int]]:
+    """(first sequence, sequences) of each block of ``per_block`` sequences, rounded down to a multiple of
+    mixture_step (at least one step), so that the blocks' mixtures concatenated are mixture(n, ...)."""
+    step = mixture_step(frames)
+    size = max(step, per_block // step * step)
+    return [(start, min(size, n - start)) for start in range(0, n, size)]
+
+
 def peak_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 ** 2
 
 
 def offline(n: int, args) -> dict:
-    from services.grapher.builder import GraphParams, build_graph
+    from services.grapher.builder import GraphParams, build_graph, build_graph_from_blocks
     from services.grapher.sampling import random_walk_triplets
-    features, sequence_index = mixture(n, args.frames, args.dim, args.seed)
     params = dataclasses.replace(GraphParams(), backend=args.backend, max_candidates=args.max_candidates)
     timings: dict = {}
-    t0 = time.perf_counter()
-    graph = build_graph(features, sequence_index, params, seed=args.seed, timings=timings)
-    built = time.perf_counter() - t0
+    blocked = {}
+    if args.blocks:
+        plan = block_plan(n, args.blocks, args.frames)
+
+        def read_block(b):
+            start, m = plan[b]
+            return mixture(m, args.frames, args.dim, args.seed, first=start)
+        t0 = time.perf_counter()
+        graph = build_graph_from_blocks(read_block, [m * args.frames for _, m in plan], params, seed=args.seed,
+                                        timings=timings)
+        built = time.perf_counter() - t0
+        features_gb = max(m for _, m in plan) * args.frames * args.dim * 4 / 1e9
+        blocked = {"blocks": len(plan), "sequences_per_block": plan[0][1], "read_s": timings["read blocks"],
+                   "build_s_without_reads": built - timings["read blocks"],
+                   "all_features_gb": n * args.frames * args.dim * 4 / 1e9}
+    else:
+        features, sequence_index = mixture(n, args.frames, args.dim, args.seed)
+        features_gb = features.nbytes / 1e9
+        t0 = time.perf_counter()
+        graph = build_graph(features, sequence_index, params, seed=args.seed, timings=timings)
+        built = time.perf_counter() - t0
     t = time.perf_counter()
     random_walk_triplets(graph.walk, graph.weights, args.triplets, seed=args.seed)
     sampled = time.perf_counter() - t
     edges = int((graph.weights > 0).sum()) // 2
-    return {"n": n, "mode": "offline", "backend": "sparse" if graph.sparse else "dense", "build_s": built,
-            "steps_s": timings, "triplets_s": sampled, "edges": edges,
+    return {"n": n, "mode": "offline", "dim": args.dim, "backend": "sparse" if graph.sparse else "dense",
+            "build_s": built, "steps_s": timings, "triplets_s": sampled, "edges": edges,
             "candidate_pairs": int(graph.similarity.nnz // 2) if graph.sparse else None,
-            "peak_rss_gb": peak_gb(), "features_gb": features.nbytes / 1e9}
+            "peak_rss_gb": peak_gb(), "features_gb": features_gb, **blocked}
 
 
 def incremental(n: int, args) -> dict:
@@ -218,6 +260,9 @@ def main() -> None:
     parser.add_argument("--backend", default="auto", choices=["auto", "dense", "sparse"])
     parser.add_argument("--max-candidates", type=int, default=64)
     parser.add_argument("--triplets", type=int, default=20000)
+    parser.add_argument("--blocks", type=int, default=0, metavar="SEQUENCES_PER_BLOCK",
+                        help="offline: build from the mixture generated this many sequences at a time (rounded "
+                             "down to a multiple of the generator's step; 0: the whole array in memory)")
     parser.add_argument("--incremental", action="store_true", help="the live grapher's add cost instead")
     parser.add_argument("--batch", type=int, default=0,
                         help="sequences per add() while building (incremental; 0: all in one)")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -9,8 +10,9 @@ import numpy as np
 from common.validation import check_features
 from scipy import sparse
 
-from services.grapher.graph import (SparseWalk, auto_lambda, auto_lambda_sparse, cluster_histograms, combine,
-                                    combine_sparse, global_clusters, neighbor_candidates, pair_shared_cluster_counts,
+from services.grapher.graph import (SparseWalk, _nearest_centroid, auto_lambda, auto_lambda_sparse,
+                                    cluster_histograms, combine, combine_sparse, fit_global_kmeans, global_clusters,
+                                    global_fit_sample, neighbor_candidates, pair_shared_cluster_counts,
                                     pair_viewpoint_distance, sequence_descriptors, shared_cluster_candidates,
                                     shared_cluster_counts, sparse_pair_graph, sparse_transition_matrix,
                                     transition_matrix, viewpoint_centroids, viewpoint_distance, walk_distribution)
@@ -54,7 +56,8 @@ def build_graph(features: np.ndarray, sequence_index: np.ndarray, params: GraphP
     ``sequence_index`` (n_masks,) gives each mask's sequence in [0, n_sequences);
     every sequence needs at least one mask. ``params.backend`` picks the dense or the sparse graph
     (:func:`use_sparse`); the global clusters and viewpoint centroids are the same in both. ``timings``,
-    if given, receives the seconds of each step of the sparse path (benches).
+    if given, receives the seconds of each step (benches; the sparse path has the most steps).
+    :func:`build_graph_from_blocks` builds the same graph from features read in blocks of whole sequences.
     """
     features = check_features(features)
     sequence_index = np.asarray(sequence_index, dtype=np.int64)
@@ -69,22 +72,178 @@ def build_graph(features: np.ndarray, sequence_index: np.ndarray, params: GraphP
     clock = _Clock(timings)
     clusters = global_clusters(features, global_cluster_count(len(features), params), seed=seed)
     histograms = cluster_histograms(clusters, sequence_index, n_sequences, int(clusters.max()) + 1)
+    clock("global k-means")
+    centroids = viewpoint_centroids(features, sequence_index, n_sequences, params.n_viewpoints, seed=seed)
+    clock("viewpoint k-means")
+    descriptors = (sequence_descriptors(features, sequence_index, n_sequences)
+                   if _needs_descriptors(n_sequences, params) else None)   # timed with the candidate pairs
+    return graph_from_summaries(histograms, centroids, descriptors, params, clock)
+
+
+def graph_from_summaries(histograms: sparse.spmatrix, centroids: np.ndarray, descriptors: np.ndarray | None,
+                         params: GraphParams, clock: "_Clock | None" = None) -> SequenceGraph:
+    """The graph from what the features are reduced to: the (n_sequences, k) global cluster histograms, the
+    (n_sequences, n_viewpoints, d) viewpoint centroids and, for neighbour candidates on the sparse path
+    (:func:`_needs_descriptors`), the (n_sequences, d) sequence descriptors (else None). The common tail of
+    :func:`build_graph` and :func:`build_graph_from_blocks`."""
+    clock = clock or _Clock(None)
+    n_sequences = histograms.shape[0]
     if use_sparse(n_sequences, params):
-        clock("global k-means")
-        centroids = viewpoint_centroids(features, sequence_index, n_sequences, params.n_viewpoints, seed=seed)
-        clock("viewpoint k-means")
         if params.candidates == "neighbors":
-            rows, cols = neighbor_candidates(sequence_descriptors(features, sequence_index, n_sequences),
-                                             params.max_candidates or 64)
+            rows, cols = neighbor_candidates(descriptors, params.max_candidates or 64)
         else:
             rows, cols = shared_cluster_candidates(histograms, params.plus_normalization, params.max_candidates)
         clock("candidate pairs")
-        graph = sparse_graph(histograms, centroids, rows, cols, params, clock)
-        return graph
+        return sparse_graph(histograms, centroids, rows, cols, params, clock)
     similarity = shared_cluster_counts(histograms, params.plus_normalization)
-    centroids = viewpoint_centroids(features, sequence_index, n_sequences, params.n_viewpoints, seed=seed)
     distance = viewpoint_distance(centroids, params.minus_reduction)
-    return combine_graph(similarity, distance, params)
+    graph = combine_graph(similarity, distance, params)
+    clock("W+, W-, lambda, W, T^H")
+    return graph
+
+
+def _needs_descriptors(n_sequences: int, params: GraphParams) -> bool:
+    return use_sparse(n_sequences, params) and params.candidates == "neighbors"
+
+
+def block_seed(seed: int, block: int) -> int:
+    """The seed of block ``block``'s viewpoint k-means in :func:`build_graph_from_blocks`: ``seed + block``
+    (block 0 gets ``seed`` itself, so that a one-block build equals :func:`build_graph`)."""
+    return int(seed) + int(block)
+
+
+@dataclass
+class GraphSummaries:
+    """What :func:`summarize_blocks` reduces the features to: each mask's global cluster id and (global)
+    sequence, the (n_sequences, k) cluster histograms, the (n_sequences, n_viewpoints, d) viewpoint centroids
+    and the (n_sequences, d) sequence descriptors (None unless neighbour candidates need them)."""
+
+    clusters: np.ndarray
+    sequence_index: np.ndarray
+    histograms: sparse.csr_matrix
+    centroids: np.ndarray
+    descriptors: np.ndarray | None
+
+
+def build_graph_from_blocks(read_block: Callable[[int], tuple[np.ndarray, np.ndarray]], block_sizes: Sequence[int],
+                            params: GraphParams = GraphParams(), seed: int = 0, timings: dict | None = None,
+                            max_fit_samples: int = 10000) -> SequenceGraph:
+    """The graph of :func:`build_graph` over features that arrive in blocks of whole sequences, never all at once:
+    :func:`summarize_blocks`, then the same tail as build_graph (:func:`graph_from_summaries`)."""
+    clock = _Clock(timings)
+    summaries = summarize_blocks(read_block, block_sizes, params, seed, clock, max_fit_samples)
+    return graph_from_summaries(summaries.histograms, summaries.centroids, summaries.descriptors, params, clock)
+
+
+def summarize_blocks(read_block: Callable[[int], tuple[np.ndarray, np.ndarray]], block_sizes: Sequence[int],
+                     params: GraphParams = GraphParams(), seed: int = 0, timings: "dict | _Clock | None" = None,
+                     max_fit_samples: int = 10000) -> GraphSummaries:
+    """The :class:`GraphSummaries` of features that arrive in blocks of whole sequences, never all at once.
+
+    ``read_block(b)`` returns block b's ``(features (m_b, d), local_sequence_index (m_b,))``, local indices in
+    [0, n_b) with a mask for each (a per-video feature cache, a generator); ``block_sizes[b]`` is m_b, block b's
+    number of masks (rows), known before reading it. Block b's sequences are the graph's sequences
+    ``n_0 + ... + n_{b-1}`` onwards and its masks the masks ``m_0 + ... + m_{b-1}`` onwards, so the graph is
+    the one of :func:`build_graph` on the blocks concatenated, in two passes over the blocks (each is read
+    twice, one at a time):
+
+    1. the global k-means' fit sample: the same masks, drawn by the same rule and seed as
+       :func:`~services.grapher.graph.global_clusters` (at most ``max_fit_samples`` of all the masks), so its
+       centroids are the single-array ones;
+    2. per block: every mask's nearest centroid (the cluster histograms), the viewpoint centroids of the
+       block's sequences and, for neighbour candidates, their descriptors.
+
+    Only the cluster ids (one int64 per mask), the (n_sequences, n_viewpoints, d) viewpoint centroids and one
+    block's features are held. The global cluster ids and histograms equal the single-array ones. The
+    viewpoint k-means, though, is seeded per call and batches its sequences by length, so block b's centroids
+    are those of ``viewpoint_centroids`` on that block alone with seed :func:`block_seed` (seed + b): with one
+    block the graph equals :func:`build_graph`'s bit for bit, with several it is an equally valid draw of the
+    viewpoint k-means' random starts. ``timings`` also gets "read blocks", the seconds spent in ``read_block``.
+    A block that is empty, not finite, of another dimension than block 0 or whose sequence index is
+    inconsistent raises ValueError naming the block.
+    """
+    sizes = [int(m) for m in block_sizes]
+    if not sizes:
+        raise ValueError("build_graph_from_blocks needs at least one block")
+    for b, m in enumerate(sizes):
+        if m <= 0:
+            raise ValueError(f"block {b}: block_sizes must be positive numbers of masks, got {m}")
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    n_masks = int(starts[-1])
+    clock = timings if isinstance(timings, _Clock) else _Clock(timings)
+
+    def read(b: int, dim: int | None, n_block_sequences: int | None) -> tuple[np.ndarray, np.ndarray, int]:
+        features, local = read_block(b)
+        clock("read blocks")
+        features = check_features(features, name=f"block {b} features")
+        if len(features) != sizes[b]:
+            raise ValueError(f"block {b}: block_sizes[{b}] is {sizes[b]} masks, the block has {len(features)}")
+        if dim is not None and features.shape[1] != dim:
+            raise ValueError(f"block {b}: features are {features.shape[1]}-d, block 0's are {dim}-d")
+        local = np.asarray(local)
+        if local.shape != (len(features),) or not np.issubdtype(local.dtype, np.integer):
+            raise ValueError(f"block {b}: the sequence index must be {len(features)} integers (one per mask), "
+                             f"got shape {local.shape} of {local.dtype}")
+        local = local.astype(np.int64, copy=False)
+        if local.min() < 0:
+            raise ValueError(f"block {b}: negative sequence index {int(local.min())}")
+        n_b = int(local.max()) + 1
+        if np.any(np.bincount(local, minlength=n_b) == 0):
+            raise ValueError(f"block {b}: every local sequence index in [0, {n_b}) needs at least one mask")
+        if n_block_sequences is not None and n_b != n_block_sequences:
+            raise ValueError(f"block {b}: {n_b} sequences on the second read, {n_block_sequences} on the first")
+        return features, local, n_b
+
+    # pass 1: the fit sample (sample[i] is the global mask index of fit row i, in the order drawn)
+    sample = global_fit_sample(n_masks, seed, max_fit_samples)
+    fit_rows, block_sequences, dim = [], [], None
+    fit = None
+    for b in range(len(sizes)):
+        features, _, n_b = read(b, dim, None)
+        if dim is None:
+            dim = features.shape[1]
+            fit = None if sample is None else np.empty((len(sample), dim), dtype=np.float32)
+        block_sequences.append(n_b)
+        if sample is None:
+            fit_rows.append(features)
+        else:
+            rows = np.flatnonzero((sample >= starts[b]) & (sample < starts[b + 1]))
+            fit[rows] = features[sample[rows] - starts[b]]
+        del features
+        clock("global k-means")
+    n_sequences = sum(block_sequences)
+    if n_sequences < 2:
+        raise ValueError(f"a graph needs at least 2 sequences, got {n_sequences}")
+    if sample is None:
+        fit = np.concatenate(fit_rows)
+        del fit_rows
+    km = fit_global_kmeans(fit, global_cluster_count(n_masks, params), n_masks, seed)
+    del fit
+    clock("global k-means")
+
+    # pass 2: cluster ids, viewpoint centroids and descriptors, block by block
+    sequence_starts = np.concatenate([[0], np.cumsum(block_sequences)])
+    clusters = km.labels_.astype(np.int64) if sample is None else np.empty(n_masks, dtype=np.int64)
+    sequence_index = np.empty(n_masks, dtype=np.int64)
+    centroids = np.empty((n_sequences, params.n_viewpoints, dim), dtype=np.float32)
+    descriptors = np.empty((n_sequences, dim), dtype=np.float32) if _needs_descriptors(n_sequences, params) else None
+    for b in range(len(sizes)):
+        features, local, n_b = read(b, dim, block_sequences[b])
+        masks, sequences = slice(starts[b], starts[b + 1]), slice(sequence_starts[b], sequence_starts[b + 1])
+        sequence_index[masks] = sequence_starts[b] + local
+        if sample is not None:
+            clusters[masks] = _nearest_centroid(features, km.cluster_centers_)
+        clock("global k-means")
+        centroids[sequences] = viewpoint_centroids(features, local, n_b, params.n_viewpoints,
+                                                   seed=block_seed(seed, b))
+        clock("viewpoint k-means")
+        if descriptors is not None:
+            descriptors[sequences] = sequence_descriptors(features, local, n_b)
+            clock("candidate pairs")
+        del features
+    histograms = cluster_histograms(clusters, sequence_index, n_sequences, int(clusters.max()) + 1)
+    clock("global k-means")
+    return GraphSummaries(clusters, sequence_index, histograms, centroids, descriptors)
 
 
 def use_sparse(n_sequences: int, params: GraphParams) -> bool:

@@ -38,15 +38,28 @@ def global_clusters(features: np.ndarray, n_clusters: int = 500, seed: int = 0,
     """
     features = check_features(features)
     n = len(features)
-    k = max(1, min(int(n_clusters), n))
-    rng = np.random.default_rng(seed)
-    fit = features if n <= max_fit_samples else features[rng.choice(n, max_fit_samples, replace=False)]
-    # random starts: k-means++ seeding of 500 centres costs minutes on two cores, and
-    # with this many small clusters a random start loses little
-    km = KMeans(n_clusters=k, init="random", n_init=1, max_iter=max_iter, random_state=seed).fit(fit)
-    if fit is features:
+    sample = global_fit_sample(n, seed, max_fit_samples)
+    km = fit_global_kmeans(features if sample is None else features[sample], n_clusters, n, seed, max_iter)
+    if sample is None:
         return km.labels_.astype(np.int64)
     return _nearest_centroid(features, km.cluster_centers_)
+
+
+def global_fit_sample(n_masks: int, seed: int = 0, max_fit_samples: int = 10000) -> np.ndarray | None:
+    """The masks :func:`global_clusters` fits its k-means on: None (all of them) up to ``max_fit_samples``
+    masks, else ``max_fit_samples`` indices drawn without replacement by a generator seeded with ``seed``,
+    in the order drawn (the order of the fit rows, which the random k-means start depends on)."""
+    if n_masks <= max_fit_samples:
+        return None
+    return np.random.default_rng(seed).choice(n_masks, max_fit_samples, replace=False)
+
+
+def fit_global_kmeans(fit: np.ndarray, n_clusters: int, n_masks: int, seed: int = 0, max_iter: int = 30) -> KMeans:
+    """The global k-means of :func:`global_clusters` fitted on ``fit`` (its fit sample of ``n_masks`` masks)."""
+    k = max(1, min(int(n_clusters), n_masks))
+    # random starts: k-means++ seeding of 500 centres costs minutes on two cores, and
+    # with this many small clusters a random start loses little
+    return KMeans(n_clusters=k, init="random", n_init=1, max_iter=max_iter, random_state=seed).fit(fit)
 
 
 def _nearest_centroid(features: np.ndarray, centroids: np.ndarray, chunk: int = 16384) -> np.ndarray:
