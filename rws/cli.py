@@ -85,7 +85,7 @@ def add_eval_parser(sub) -> None:
                    help="number of categories K: a positive integer (default: the true number, so figures stay "
                         "comparable to the paper), or 'auto' to estimate it from the data (clustering stability "
                         "of the sequences' features; the estimate per seed is printed and written to the JSON)")
-    add_params(p, LiveTrackParams, only=["min_sequence_length"])
+    add_params(p, LiveTrackParams, only=["min_sequence_length", "join_touching"])
     p.add_argument("--json", help="write all numbers to this JSON file")
     p.add_argument("--report", help="write report.md and PNG pictures into this folder")
     add_params(p, FeaturizerParams, only=["extractor", "backend"])
@@ -121,6 +121,7 @@ def _eval_options(args):
     modes = ("given", "auto") if args.seg == "both" else (args.seg,)
     return EvalOptions(segmentations=modes, seeds=tuple(range(args.seeds)), n_categories=args.categories,
                        extractor=args.extractor, methods=methods, min_sequence_length=args.min_sequence_length,
+                       join_touching=args.join_touching,
                        cache_dir=None if args.no_cache else args.cache_dir, progress=not args.quiet,
                        backend=args.backend, model_cache_dir=os.path.join(args.cache_dir, "models"),
                        dask_scheduler=args.dask_scheduler, dask_workers=args.dask_workers)

@@ -136,7 +136,7 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
                   extractor: FeatureExtractor, segmenter_params: SegmenterParams | None = None,
                   min_iou: float = 0.3, max_gap: int = 1, min_sequence_length: int = MIN_TRACK_LENGTH,
                   crop_context: float = 0.1, track_by_instance: bool = False, progress: bool = False,
-                  total_frames: int | None = None) -> MaskSet:
+                  total_frames: int | None = None, join_touching: bool = True) -> MaskSet:
     """Segment, track and featurize a stream of (frame, ground truth) pairs.
 
     segmentation : "given" takes masks from the ground truth; "auto" runs the
@@ -144,6 +144,9 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     track_by_instance : with given segmentation, link masks by their ground-truth
         instance instead of box IoU; for data sets where a video is one tracked
         object (CORe50, RGB-D Object), so tracking is skipped as in the paper.
+    join_touching : with automatic segmentation, join the tracks of one video
+        that touch in most of their shared frames (the parts of one object;
+        services.tracker.tracking.touching_groups), as the live tracker does.
     min_sequence_length : shorter tracked sequences (a mask seen in a few frames
         is usually clutter or a segmentation flicker) are dropped and counted;
         with ``track_by_instance`` the data set's own sequences need only 2 frames.
@@ -212,7 +215,8 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
                 log.warning("video %s resumes after another video; its later frames form new sequences",
                             frame.video_id)
             states[frame.video_id] = _OpenVideo(VideoTracks(frame.video_id, min_iou, max_gap, shortest,
-                                                            by_instance=track_by_instance))
+                                                            by_instance=track_by_instance,
+                                                            join_touching=join_touching and segmentation == "auto"))
         state = states[frame.video_id]
         if frame.color.size == 0:
             skipped.add("empty frames")

@@ -65,6 +65,7 @@ class EvalOptions:
     methods: MethodParams = field(default_factory=MethodParams)
     segmenter: SegmenterParams = field(default_factory=SegmenterParams)
     min_sequence_length: int = MIN_TRACK_LENGTH
+    join_touching: bool = True              # automatic segmentation: join tracks that touch (LiveTrackParams)
     cache_dir: str | None = None
     progress: bool = True
     backend: str = "auto"                   # the CNN's inference backend (FeaturizerParams.backend)
@@ -126,6 +127,7 @@ def _evaluate(source: Source, options: EvalOptions, extractor, featurized_on: st
         def build() -> MaskSet:
             masks = collect_masks(source.open_frames(), segmentation, extractor, options.segmenter,
                                  min_sequence_length=options.min_sequence_length,
+                                 join_touching=options.join_touching,
                                  track_by_instance=source.one_object_per_video and segmentation == "given",
                                  progress=options.progress, total_frames=source.total_frames)
             masks.skipped.update(source.read_summary())  # kept with the cached masks
@@ -135,6 +137,8 @@ def _evaluate(source: Source, options: EvalOptions, extractor, featurized_on: st
             if source.cache_path is not None and options.cache_dir is not None:
                 key = feature_cache_key(source.cache_path, segmentation, extractor,
                                         {"segmenter": repr(options.segmenter), "min_len": options.min_sequence_length,
+                                         **({"join_touching": True} if segmentation == "auto" and options.join_touching
+                                            else {}),
                                          **source.cache_extra})
                 masks, cached = cached_masks(options.cache_dir, key, build)
             else:

@@ -132,7 +132,8 @@ def export_foxglove(results_path: str, out: str, segmentation: str | None = None
             if video and video["id"] != frame.video_id:
                 flush()
             if not video:
-                video.update(id=frame.video_id, tracks=VideoTracks(frame.video_id, 0.3, 1, min_length), closed=[],
+                video.update(id=frame.video_id, tracks=VideoTracks(frame.video_id, 0.3, 1, min_length,
+                                                                   join_touching=segmentation == "auto"), closed=[],
                              frames=[])
             # the frames rws eval skips (collect_masks) are shown without masks and not fed to the tracker
             usable = frame.color.size > 0 and (

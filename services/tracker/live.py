@@ -52,6 +52,10 @@ class LiveTrackParams:
                                      help="tracks shorter than this many frames are dropped, as offline: with "
                                           "automatic segmentation they are mostly flicker; a data set's own "
                                           "per-object videos need only 2")
+    join_touching: bool = param(True, help="join the tracks of one video whose masks touch in most of the frames "
+                                           "they share (the parts of an object the segmenter cut in two; automatic "
+                                           "segmentation only); a kept track that closes waits for the open tracks "
+                                           "it touches")
     idle_s: float = param(30.0, flag="--idle", help="close a video after this many seconds without a frame")
     end_grace_s: float = param(5.0, flag="--end-grace", help="after the recorder's end of a video, seconds to "
                                                              "wait for its frames still on their way")
@@ -125,7 +129,7 @@ class LiveTracker:
         if video is None:
             video = _Video(batch.camera_id, batch.extractor, batch.features.shape[1],
                            VideoTracks(batch.video_id, self.params.min_iou, self.params.max_gap,
-                                       self.params.min_sequence_length), now,
+                                       self.params.min_sequence_length, join_touching=self.params.join_touching), now,
                            joined_late=batch.index > 0)
             if key in self._early_ends:
                 video.end_index, video.end_frames, video.end_seen = self._early_ends.pop(key)

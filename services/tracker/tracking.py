@@ -5,12 +5,22 @@ masks of the same object means *maximising* the total IoU, which is what is
 solved here (scipy's linear_sum_assignment on -IoU). A pair below ``min_iou``
 is never linked: the older track ends (after ``max_gap`` frames without a
 match) and the newer mask starts a track of its own.
+
+With automatic segmentation, an object of two colours or of two convex parts
+(a drill's barrel and grip, a mug's handle) often comes out of the segmenter
+as two masks in every frame, so two tracks. Tracks of one video that touch in
+the image in most of the frames they share are then joined into one sequence
+(:func:`touching_groups`): parts of one object stay in contact as it turns
+or the camera moves. Two objects standing against each other stay in contact
+too, so this trades some sequences of two objects for whole ones; the README
+gives the measured effect.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 from scipy.optimize import linear_sum_assignment
 
 from common.types import Segment, Sequence
@@ -21,6 +31,21 @@ from common.types import Segment, Sequence
 # to 81.5% ACC (tracks under 2, 4, 6, 8, 12 frames dropped: 64.2, 66.2, 76.8, 81.5, 82.4%) while
 # keeping 85% of the object masks. A viewpoint comparison (5 centroids) also needs several frames.
 MIN_TRACK_LENGTH = 8
+
+
+# Joining touching tracks (touching_groups). Chosen on the synthetic turntable (ideal and Kinect sensor) and
+# tabletop recordings with automatic segmentation, 3 seeds: with these values the default method went from
+# 81.1 to 94.2 (ideal turntable), 68.3 to 79.8 (Kinect turntable) and 67.5 to 74.0% ACC (tabletop), while
+# 95.5% instead of 99.3% of the tabletop's tracked masks stayed with their sequence's majority category.
+# Requiring contact in half the shared frames instead of 80% made tabletop sequences of several objects
+# (purity 0.880, ACC 56.9); a depth-continuity test at the contact (which the tracker cannot see) kept
+# purity but joined almost nothing (68.4).
+CONTACT_BAND_PX = 2            # a pixel within this many pixels (square neighbourhood) of the other mask is contact
+MIN_CONTACT_PX = 10            # contact pixels on each side, at least, and ...
+CONTACT_PER_SQRT_AREA = 0.5    # ... at least this times the square root of the smaller mask's area
+MIN_CONTACT_FRACTION = 0.8     # of the shared frames, in which the two tracks must touch
+MIN_SHARED_FRAMES = 4
+MAX_COMPARED_FRAMES = 64     # evenly spaced shared frames compared, at most
 
 
 def box_iou(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
@@ -48,6 +73,68 @@ def match_boxes(previous: np.ndarray, current: np.ndarray, min_iou: float) -> li
     iou = box_iou(previous, current)
     rows, cols = linear_sum_assignment(-iou)
     return [(int(i), int(j)) for i, j in zip(rows, cols) if iou[i, j] >= min_iou]
+
+
+def contact_pixels(a: Segment, b: Segment, band: int = CONTACT_BAND_PX) -> int:
+    """Pixels of the smaller side of the contact between two masks of one frame: the number of pixels of ``a``
+    within ``band`` pixels (a square neighbourhood) of ``b``, or of ``b`` near ``a``, whichever is fewer."""
+    ax0, ay0, ax1, ay1 = a.box
+    bx0, by0, bx1, by1 = b.box
+    if max(ax0, bx0) - min(ax1, bx1) >= band or max(ay0, by0) - min(ay1, by1) >= band:
+        return 0   # the boxes are farther apart than the band
+    x0, y0 = min(ax0, bx0), min(ay0, by0)   # both masks in the window of their joint box
+    window = np.zeros((2, max(ay1, by1) - y0, max(ax1, bx1) - x0), dtype=bool)
+    window[0, ay0 - y0:ay1 - y0, ax0 - x0:ax1 - x0] = a.mask
+    window[1, by0 - y0:by1 - y0, bx0 - x0:bx1 - x0] = b.mask
+    square = np.ones((2 * band + 1, 2 * band + 1), dtype=bool)
+    near_b = ndimage.binary_dilation(window[1], square)
+    near_a = ndimage.binary_dilation(window[0], square)
+    return int(min(np.count_nonzero(window[0] & near_b), np.count_nonzero(window[1] & near_a)))
+
+
+def touching(a: Segment, b: Segment) -> bool:
+    """Whether two masks of one frame are in contact along enough of their outlines (the thresholds above)."""
+    need = max(MIN_CONTACT_PX, CONTACT_PER_SQRT_AREA * np.sqrt(min(a.area, b.area)))
+    return contact_pixels(a, b) >= need
+
+
+def touching_groups(sequences: list[Sequence], min_fraction: float = MIN_CONTACT_FRACTION,
+                    min_shared_frames: int = MIN_SHARED_FRAMES) -> list[list[int]]:
+    """Groups (indices into ``sequences``, each group ascending, groups by first index) of the tracks of one
+    video to join: two tracks are linked when they share at least ``min_shared_frames`` frames and their masks
+    touch (:func:`touching`) in at least ``min_fraction`` of those; groups are the linked components."""
+    parent = list(range(len(sequences)))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    by_frame = [{s.frame_index: s for s in sequence.segments} for sequence in sequences]
+    for i in range(len(sequences)):
+        for j in range(i + 1, len(sequences)):
+            if sequences[i].video_id != sequences[j].video_id:
+                continue
+            shared = sorted(by_frame[i].keys() & by_frame[j].keys())
+            if len(shared) < min_shared_frames:
+                continue
+            # tracks of a long live video share thousands of frames: compare evenly spaced ones
+            shared = [shared[k] for k in np.unique(np.linspace(0, len(shared) - 1, MAX_COMPARED_FRAMES).astype(int))]
+            contact = sum(touching(by_frame[i][f], by_frame[j][f]) for f in shared)
+            if contact >= min_fraction * len(shared):
+                parent[root(j)] = root(i)
+    groups: dict[int, list[int]] = {}
+    for i in range(len(sequences)):
+        groups.setdefault(root(i), []).append(i)
+    return sorted(groups.values())
+
+
+def join_sequences(sequences: list[Sequence]) -> Sequence:
+    """One sequence of the segments of several tracks, in frame order (a frame's masks in track order); it keeps
+    the first track's id."""
+    segments = sorted((s for sequence in sequences for s in sequence.segments), key=lambda s: s.frame_index)
+    return Sequence(sequences[0].sequence_id, sequences[0].video_id, segments)
 
 
 @dataclass
@@ -148,16 +235,23 @@ class VideoTracks:
     by_instance : link masks by a given instance id instead of box IoU (a data
         set whose videos are one tracked object each); its sequences, named
         ``<video>/<instance>``, close only at :meth:`finish`, in order of first sight.
+    join_touching : join tracks that touch in most of their shared frames
+        (:func:`touching_groups`), for automatic segmentation: a kept track
+        (``min_length`` or longer) that closes is held while a track that was
+        open in its frames is still open, and the held tracks are then
+        released together, joined where they touch.
 
     :meth:`add` returns the sequences that closed with that frame,
     :meth:`finish` the rest; each comes as (sequence, payloads in mask order).
     """
 
     def __init__(self, video_id: str, min_iou: float = 0.3, max_gap: int = 1, min_length: int = MIN_TRACK_LENGTH,
-                 by_instance: bool = False):
+                 by_instance: bool = False, join_touching: bool = False):
         self.video_id, self.min_length, self.by_instance = video_id, min_length, by_instance
+        self.join_touching = join_touching and not by_instance
         self.tracker = IoUTracker(video_id, min_iou, max_gap)
         self.dropped_short = 0
+        self._held: list[Sequence] = []                # closed kept tracks waiting for the tracks beside them
         self._payloads: dict[int, object] = {}         # id(segment) -> payload
         self._by_instance: dict[int, Sequence] = {}
 
@@ -181,7 +275,8 @@ class VideoTracks:
         return self._emit(closed)
 
     def open_sequences(self) -> list[Sequence]:
-        return list(self._by_instance.values()) if self.by_instance else self.tracker.open_sequences()
+        """Sequences not yet emitted: open tracks, and closed ones held to be joined."""
+        return list(self._by_instance.values()) if self.by_instance else self.tracker.open_sequences() + self._held
 
     def finish(self) -> list[tuple[Sequence, list]]:
         """Close every open sequence (the end of the video)."""
@@ -189,14 +284,35 @@ class VideoTracks:
             closed, self._by_instance = list(self._by_instance.values()), {}
         else:
             closed = self.tracker.finish()
-        return self._emit(closed)
+        return self._emit(closed, finished=True)
 
-    def _emit(self, sequences: list[Sequence]) -> list[tuple[Sequence, list]]:
-        out = []
+    def _emit(self, sequences: list[Sequence], finished: bool = False) -> list[tuple[Sequence, list]]:
+        kept = []
         for sequence in sequences:
-            payloads = [self._payloads.pop(id(segment)) for segment in sequence.segments]
             if len(sequence) < self.min_length:
+                for segment in sequence.segments:
+                    del self._payloads[id(segment)]
                 self.dropped_short += 1
-                continue
-            out.append((sequence, payloads))
+            else:
+                kept.append(sequence)
+        if self.join_touching and (sequences or finished):
+            kept = self._release(kept, finished)
+        return [(sequence, [self._payloads.pop(id(segment)) for segment in sequence.segments]) for sequence in kept]
+
+    def _release(self, closed: list[Sequence], finished: bool) -> list[Sequence]:
+        """Hold the newly closed tracks; return the held ones that touch no open track, joined where they touch.
+
+        A closed track shares with an open one only frames that are past, so whether the two touch is already
+        decided; a group that holds an open track waits for it to close."""
+        self._held.extend(closed)
+        still_open = [] if finished else self.tracker.open_sequences()
+        groups = touching_groups(self._held + still_open)
+        out, held = [], []
+        for group in groups:
+            if group[-1] >= len(self._held):     # an open track in the group
+                held.extend(self._held[i] for i in group if i < len(self._held))
+            else:
+                members = [self._held[i] for i in group]
+                out.append(join_sequences(members) if len(members) > 1 else members[0])
+        self._held = held
         return out

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from common.types import Segment
-from services.tracker.tracking import IoUTracker, VideoTracks, box_iou, match_boxes, track_video
+from services.tracker.tracking import (IoUTracker, VideoTracks, box_iou, contact_pixels, match_boxes, touching_groups,
+                                      track_video)
 
 
 def seg(frame, box):
@@ -100,3 +101,70 @@ def test_a_live_tracker_forgets_the_oldest_ended_videos_so_its_memory_is_bounded
     assert list(tracker._ended) == [("cam0", "v2"), ("cam0", "v3"), ("cam0", "v4")]
     with pytest.raises(ValueError, match="came after the video ended"):
         tracker.update(batch("v4", 1, [(0, 0, 10, 10)]), now=6)
+
+
+def test_contact_pixels_by_hand():
+    # two 10-row rectangles side by side: the 2 columns of each within 2 px of the other are 2 x 10 = 20 pixels
+    left, right = seg(0, (0, 0, 5, 10)), seg(0, (5, 0, 10, 10))
+    assert contact_pixels(left, right) == 20
+    # column 5 empty between them: only the last column of each is within 2 px of the other: 10 pixels
+    assert contact_pixels(left, seg(0, (6, 0, 11, 10))) == 10
+    # columns 5 and 6 empty: 3 px apart, no contact
+    assert contact_pixels(left, seg(0, (7, 0, 12, 10))) == 0
+    # the smaller side counts: a 3-row strip against the 10-row rectangle touches with 2 x 3 pixels of its own
+    assert contact_pixels(left, seg(0, (5, 0, 8, 3))) == 6
+
+
+def test_touching_groups_join_tracks_in_contact_in_most_shared_frames():
+    from common.types import Sequence
+
+    def track(name, boxes, video="v"):
+        return Sequence(name, video, [Segment(video, f, b, np.ones((b[3] - b[1], b[2] - b[0]), bool))
+                                      for f, b in enumerate(boxes)])
+    # 20 x 20 parts: contact 2 x 20 = 40 px >= max(10, 0.5 * sqrt(400) = 10)
+    barrel = track("a", [(0, 0, 20, 20)] * 10)
+    grip = track("b", [(20, 0, 40, 20)] * 8 + [(30, 0, 50, 20)] * 2)      # in contact in 8 of 10 frames
+    apart = track("c", [(20, 0, 40, 20)] * 7 + [(30, 0, 50, 20)] * 3)     # in contact in 7 of 10 frames
+    elsewhere = track("d", [(0, 0, 20, 20)] * 10, video="w")              # the same place in another video
+    assert touching_groups([barrel, grip]) == [[0, 1]]
+    assert touching_groups([barrel, apart]) == [[0], [1]]
+    assert touching_groups([barrel, elsewhere]) == [[0], [1]]
+    assert touching_groups([barrel, track("e", [(20, 0, 40, 20)] * 3)]) == [[0], [1]]   # 3 shared frames < 4
+    # linked components: a touches b, b touches a far-right part f, so all three join
+    far = track("f", [(40, 0, 60, 20)] * 10)
+    assert touching_groups([barrel, grip, far]) == [[0, 1, 2]]
+
+
+def test_video_tracks_join_the_parts_of_one_object_and_hold_a_part_until_the_other_closes():
+    tracks = VideoTracks("v", min_length=3, join_touching=True)
+    out = []
+    for f in range(12):
+        segments = [seg(f, (0, 0, 20, 20)), seg(f, (60, 0, 80, 20))]       # an object, and another far away
+        if f < 6:
+            segments.append(seg(f, (20, 0, 40, 20)))                     # a part of the first, seen 6 frames
+        out += tracks.add(f, segments, [(f, j) for j in range(len(segments))])
+    assert out == []           # the part closed at frame 7, held: the object it touches is still open
+    assert len(tracks.open_sequences()) == 3
+    out += tracks.finish()
+    lengths = sorted(len(sequence) for sequence, _ in out)
+    assert lengths == [12, 18]                                            # 12 + 6 masks joined; the far one alone
+    joined, payloads = max(out, key=lambda o: len(o[0]))
+    assert payloads == [(s.frame_index, 0 if s.box[0] == 0 else 2) for s in joined.segments]
+    assert [s.frame_index for s in joined.segments] == sorted(s.frame_index for s in joined.segments)
+    # without joining: three sequences, and the part is emitted when it closes
+    plain = VideoTracks("v", min_length=3)
+    emitted = []
+    for f in range(12):
+        segments = [seg(f, (0, 0, 20, 20)), seg(f, (60, 0, 80, 20))] + ([seg(f, (20, 0, 40, 20))] if f < 6 else [])
+        emitted.append(len(plain.add(f, segments, list(range(len(segments))))))
+    assert emitted[7] == 1 and sorted(len(s) for s, _ in plain.finish()) == [12, 12]
+
+
+def test_a_held_track_that_touches_no_open_track_is_released_when_it_closes():
+    tracks = VideoTracks("v", min_length=3, join_touching=True)
+    released = []
+    for f in range(12):
+        segments = [seg(f, (0, 0, 20, 20))] + ([seg(f, (60, 0, 80, 20))] if f < 6 else [])
+        released.append([len(s) for s, _ in tracks.add(f, segments, list(range(len(segments))))])
+    assert released[7] == [6] and sum(map(len, released)) == 1           # closed after 2 missed frames, not held
+    assert [len(s) for s, _ in tracks.finish()] == [12]
