@@ -17,6 +17,7 @@ gives the measured effect.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -98,11 +99,26 @@ def touching(a: Segment, b: Segment) -> bool:
     return contact_pixels(a, b) >= need
 
 
-def touching_groups(sequences: list[Sequence], min_fraction: float = MIN_CONTACT_FRACTION,
-                    min_shared_frames: int = MIN_SHARED_FRAMES) -> list[list[int]]:
-    """Groups (indices into ``sequences``, each group ascending, groups by first index) of the tracks of one
-    video to join: two tracks are linked when they share at least ``min_shared_frames`` frames and their masks
-    touch (:func:`touching`) in at least ``min_fraction`` of those; groups are the linked components."""
+def tracks_touch(a: Sequence, b: Sequence, min_fraction: float = MIN_CONTACT_FRACTION,
+                 min_shared_frames: int = MIN_SHARED_FRAMES) -> bool:
+    """Whether two tracks of one video share at least ``min_shared_frames`` frames and their masks touch
+    (:func:`touching`) in at least ``min_fraction`` of those."""
+    if a.video_id != b.video_id:
+        return False
+    in_a = {s.frame_index: s for s in a.segments}
+    in_b = {s.frame_index: s for s in b.segments}
+    shared = sorted(in_a.keys() & in_b.keys())
+    if len(shared) < min_shared_frames:
+        return False
+    # tracks of a long live video share thousands of frames: compare evenly spaced ones
+    shared = [shared[k] for k in np.unique(np.linspace(0, len(shared) - 1, MAX_COMPARED_FRAMES).astype(int))]
+    return sum(touching(in_a[f], in_b[f]) for f in shared) >= min_fraction * len(shared)
+
+
+def touching_groups(sequences: list[Sequence], linked: Callable[[int, int], bool] | None = None) -> list[list[int]]:
+    """Groups (indices into ``sequences``, each group ascending, groups by first index) of tracks to join: the
+    connected components of ``linked(i, j)`` (default: :func:`tracks_touch` of the two)."""
+    linked = linked or (lambda i, j: tracks_touch(sequences[i], sequences[j]))
     parent = list(range(len(sequences)))
 
     def root(i: int) -> int:
@@ -111,18 +127,9 @@ def touching_groups(sequences: list[Sequence], min_fraction: float = MIN_CONTACT
             i = parent[i]
         return i
 
-    by_frame = [{s.frame_index: s for s in sequence.segments} for sequence in sequences]
     for i in range(len(sequences)):
         for j in range(i + 1, len(sequences)):
-            if sequences[i].video_id != sequences[j].video_id:
-                continue
-            shared = sorted(by_frame[i].keys() & by_frame[j].keys())
-            if len(shared) < min_shared_frames:
-                continue
-            # tracks of a long live video share thousands of frames: compare evenly spaced ones
-            shared = [shared[k] for k in np.unique(np.linspace(0, len(shared) - 1, MAX_COMPARED_FRAMES).astype(int))]
-            contact = sum(touching(by_frame[i][f], by_frame[j][f]) for f in shared)
-            if contact >= min_fraction * len(shared):
+            if linked(i, j):
                 parent[root(j)] = root(i)
     groups: dict[int, list[int]] = {}
     for i in range(len(sequences)):
@@ -252,6 +259,7 @@ class VideoTracks:
         self.tracker = IoUTracker(video_id, min_iou, max_gap)
         self.dropped_short = 0
         self._held: list[Sequence] = []                # closed kept tracks waiting for the tracks beside them
+        self._touch: dict[tuple[str, str], bool] = {}  # (held track, other track) ids -> tracks_touch
         self._payloads: dict[int, object] = {}         # id(segment) -> payload
         self._by_instance: dict[int, Sequence] = {}
 
@@ -306,7 +314,16 @@ class VideoTracks:
         decided; a group that holds an open track waits for it to close."""
         self._held.extend(closed)
         still_open = [] if finished else self.tracker.open_sequences()
-        groups = touching_groups(self._held + still_open)
+        tracks = self._held + still_open
+
+        def linked(i: int, j: int) -> bool:
+            if i >= len(self._held):
+                return False    # two open tracks: whether they touch does not decide what can be released
+            key = (tracks[i].sequence_id, tracks[j].sequence_id)
+            if key not in self._touch:   # final once one of the two is closed: the frames they share are past
+                self._touch[key] = tracks_touch(tracks[i], tracks[j])
+            return self._touch[key]
+        groups = touching_groups(tracks, linked)
         out, held = [], []
         for group in groups:
             if group[-1] >= len(self._held):     # an open track in the group
@@ -315,4 +332,6 @@ class VideoTracks:
                 members = [self._held[i] for i in group]
                 out.append(join_sequences(members) if len(members) > 1 else members[0])
         self._held = held
+        kept_ids = {t.sequence_id for t in self._held + still_open}
+        self._touch = {k: v for k, v in self._touch.items() if k[0] in kept_ids and k[1] in kept_ids}
         return out
