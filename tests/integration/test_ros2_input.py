@@ -97,6 +97,11 @@ def test_zenoh_bridge_ros2dds_keys_are_the_topic_names(pipeline):
             for t in (msgs.COMPRESSED_TOPIC, msgs.DEPTH_TOPIC, msgs.INFO_TOPIC)}
     wait_until(lambda: all(x.matching_status.matching for x in pubs.values()), 30, "the recorder's subscriptions")
     intrinsics = msgs.default_intrinsics(SIZE[1], SIZE[0])
+    # Zenoh keeps the order within a key, not across keys, and a frame paired before any CameraInfo is dropped by
+    # design (test_missing_camera_info_is_named_counted_and_the_next_frame_read): under load the first depth and
+    # colour could overtake the first camera_info, so one goes ahead of the frames, with time to arrive
+    pubs[msgs.INFO_TOPIC].put(msgs.cdr(msgs.camera_info_message(intrinsics, time.time_ns())))
+    time.sleep(1.0)
     for k in range(4):                # CompressedImage jpeg on .../compressed, depth with the very same stamp
         stamp = time.time_ns()
         pubs[msgs.INFO_TOPIC].put(msgs.cdr(msgs.camera_info_message(intrinsics, stamp)))
