@@ -35,9 +35,10 @@ MIN_TRACK_LENGTH = 8
 
 
 # Joining touching tracks (touching_groups). Chosen on the synthetic turntable (ideal and Kinect sensor) and
-# tabletop recordings with automatic segmentation, 3 seeds: with these values the default method went from
-# 81.1 to 94.2 (ideal turntable), 68.3 to 79.8 (Kinect turntable) and 67.5 to 74.0% ACC (tabletop), while
-# 95.5% instead of 99.3% of the tabletop's tracked masks stayed with their sequence's majority category.
+# tabletop recordings with automatic segmentation, re-tracking the same masks, 3 seeds: with these values the
+# default method went from 81.1 to 94.2 (ideal turntable), 68.3 to 79.8 (Kinect turntable) and 67.5 to 74.0%
+# ACC (tabletop), while 95.5% instead of 99.3% of the tabletop's tracked masks stayed with their sequence's
+# majority category (the README has the figures of the code as committed, over more seeds).
 # Requiring contact in half the shared frames instead of 80% made tabletop sequences of several objects
 # (purity 0.880, ACC 56.9); a depth-continuity test at the contact (which the tracker cannot see) kept
 # purity but joined almost nothing (68.4).
@@ -243,10 +244,10 @@ class VideoTracks:
         set whose videos are one tracked object each); its sequences, named
         ``<video>/<instance>``, close only at :meth:`finish`, in order of first sight.
     join_touching : join tracks that touch in most of their shared frames
-        (:func:`touching_groups`), for automatic segmentation: a kept track
-        (``min_length`` or longer) that closes is held while a track that was
-        open in its frames is still open, and the held tracks are then
-        released together, joined where they touch.
+        (:func:`tracks_touch`), for automatic segmentation: a kept track
+        (``min_length`` or longer) that closes is held while it touches a
+        track that is still open (directly or through other held tracks),
+        then released, joined with the tracks it touches.
 
     :meth:`add` returns the sequences that closed with that frame,
     :meth:`finish` the rest; each comes as (sequence, payloads in mask order).
