@@ -42,6 +42,10 @@ class TrackerWiring:
 
     def on_features(self, received: Received) -> None:
         batch = decode_features(received.payload)
+        # declared at the camera's first frame, not at its first closed sequence: consumers that see a new
+        # publisher ask for its cache, and a cache that already held the first sequences (several at once
+        # when joined tracks are released together) sent them over the link a second time, to each consumer
+        self._sequences_publisher(batch.camera_id)
         try:
             track_ids, closed = self.tracker.update(batch, time.monotonic())
         except ValueError as exc:  # a repeated, late or out-of-order frame: not malformed, just not usable
@@ -62,11 +66,13 @@ class TrackerWiring:
     def expire(self) -> None:
         self._publish(self.tracker.expire(time.monotonic()))
 
+    def _sequences_publisher(self, camera_id: str):
+        return self.service.publisher("sequences", self.service.keys.sequences(camera_id), reliable=True,
+                                      cache=SEQUENCES_CACHE)
+
     def _publish(self, closed: list[ClosedSequence]) -> None:
         for c in closed:
-            publisher = self.service.publisher("sequences", self.service.keys.sequences(c.camera_id), reliable=True,
-                                               cache=SEQUENCES_CACHE)
-            publisher.put(encode_sequence(c))
+            self._sequences_publisher(c.camera_id).put(encode_sequence(c))
         self.service.info["sequences_closed"] = self.service.info.get("sequences_closed", 0) + len(closed)
         self.service.info["short_sequences_dropped"] = self.tracker.dropped_short
         self.service.info["frames_lost_before_tracking"] = self.tracker.frames_lost
