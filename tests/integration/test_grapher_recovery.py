@@ -77,7 +77,10 @@ def test_a_grapher_killed_and_restarted_never_reuses_a_batch_id_or_seed(pipeline
 
     pipeline.start("grapher", *flags)
     pipeline.wait_alive("grapher")
-    assert grapher(pipeline)["triplet_batches"] >= before   # the count survived the SIGKILL
+    def answered() -> dict | None:   # the status reply can lag the liveliness token under load ({} until then)
+        info = grapher(pipeline)
+        return info if "triplet_batches" in info else None
+    assert wait_until(answered, 60, "the restarted grapher's status")["triplet_batches"] >= before   # survived the SIGKILL
     publish(pipeline, sequences(N_SEQUENCES, 20), holds=N_SEQUENCES + 20)
     wait_until(lambda: grapher(pipeline).get("triplet_batches", 0) > before, 120,
                "a batch after the restart")
