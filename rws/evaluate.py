@@ -30,7 +30,8 @@ from services.grapher.builder import SequenceGraph, build_graph
 from services.grapher.graph import viewpoint_centroids, viewpoint_distance
 from services.grapher.labels import category_labels, label_masks
 from services.grapher.partition import estimate_categories
-from services.grapher.sampling import mask_triplets, random_walk_triplets, tracking_triplets, transitive_triplets
+from services.grapher.sampling import (mask_triplets, partial_tracks, random_walk_triplets, tracking_triplets,
+                                       transitive_triplets, without_partial_tracks)
 from services.segmenter.quality import assign_instances, combine_quality, segmentation_quality
 from services.segmenter.segment import SegmenterParams, segment_frame
 from services.tracker.tracking import MIN_TRACK_LENGTH, VideoTracks
@@ -285,11 +286,12 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
     """Category label of every mask under one compared method, for one seed.
 
     ``trained`` (one dict per seed) keeps each trained Gamma(Phi); with
-    ``--no-cancel-false-negatives`` rws-sequence-spectral clusters the very
-    embedding rws-weighted trains (same triplets, same seed), which is then
-    trained once.
+    ``--no-cancel-false-negatives --partial-track-share 0``
+    rws-sequence-spectral clusters the very embedding rws-weighted trains
+    (same triplets, same seed), which is then trained once.
     """
-    # the paper's rows train as the paper does; only ours cancels false negatives (TrainParams says how)
+    # the paper's rows train as the paper does; only ours cancels false negatives (TrainParams says how) and
+    # leaves partial tracks out of anchors and positives (GraphParams.partial_track_share)
     ours = method == "rws-sequence-spectral"
     train = TrainParams(**{**asdict(params.train), "seed": seed,
                            "cancel_false_negatives": ours and params.train.cancel_false_negatives})
@@ -314,15 +316,20 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
         triplets = random_walk_triplets(graph.walk, graph.weights, n, seed, params.positive_self)
         if method == "rws-standard-triplet":
             train.loss = "standard"
+        if ours:
+            partial = partial_tracks(np.bincount(masks.sequence_index), params.graph.partial_track_share)
+            triplets = without_partial_tracks(triplets, partial)
     else:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    # without cancelling, ours clusters the very Gamma rws-weighted trains (same triplets, same seed): trained once
-    gamma = "rws-weighted" if ours and not train.cancel_false_negatives else method
+    # without cancelling or the partial-track rule, ours clusters the very Gamma rws-weighted trains (same
+    # triplets, same seed): trained once
+    same_as_weighted = not train.cancel_false_negatives and params.graph.partial_track_share == 0
+    gamma = "rws-weighted" if ours and same_as_weighted else method
     if gamma not in trained:
         trained[gamma] = _trained_embedding(masks, triplets, train, seed)
     if ours:
-        # ours: Gamma on the paper's weighted-graph triplets, false negatives cancelled in its second half, then
-        # the sequences partitioned, each mask taking its sequence's label
+        # ours: Gamma on the paper's weighted-graph triplets less those of partial tracks, false negatives
+        # cancelled in its second half, then the sequences partitioned, each mask taking its sequence's label
         return label_masks(trained[gamma], masks.sequence_index, n_categories, seed, "sequence-spectral",
                            partition=params.partition, graph_weights=graph.weights)
     return category_labels(trained[gamma], n_categories, seed=seed, n_init=params.kmeans_n_init)

@@ -61,7 +61,7 @@ from services.grapher.graph import (_nearest_centroid, _top_per_row, cluster_his
                                     pair_viewpoint_distance, row_ratio_statistics, shared_cluster_candidates,
                                     shared_cluster_counts, sparse_pair_graph, viewpoint_centroids, viewpoint_distance)
 from services.grapher.labels import label_masks, sequence_labels, stable_relabel
-from services.grapher.sampling import mask_triplets, random_walk_triplets
+from services.grapher.sampling import mask_triplets, partial_tracks, random_walk_triplets, without_partial_tracks
 
 STATE_VERSION = 2           # 2: the sparse graph's pair list; a version 1 (dense) state is still read
 READABLE_VERSIONS = (1, 2)
@@ -459,9 +459,11 @@ class IncrementalGraph:
         return combine_graph(self.similarity, self.distance, self.params)
 
     def sample_triplets(self, n_triplets: int, seed: int, positive_self: bool = True) -> tuple[Triplets, Triplets]:
-        """(sequence triplets, mask triplets) from random walks on the current graph, as offline."""
+        """(sequence triplets, mask triplets) from random walks on the current graph, as offline (ours: partial
+        tracks are neither anchor nor positive, see GraphParams.partial_track_share)."""
         graph = self.graph()
         sequences = random_walk_triplets(graph.walk, graph.weights, n_triplets, seed, positive_self)
+        sequences = without_partial_tracks(sequences, partial_tracks(self.mask_counts, self.params.partial_track_share))
         return sequences, mask_triplets(sequences, self.mask_sequence, seed=seed)
 
     def mask_offsets(self, masks: np.ndarray) -> np.ndarray:

@@ -60,6 +60,11 @@ class GraphParams:
                                  help="W- as the 'sum' (paper) or the 'mean' of the matched viewpoint distances, "
                                       "see viewpoint_distance")
     binary: bool = param(False, help="keep only the graph's structure (the paper's binary-graph ablation)")
+    partial_track_share: float = param(
+        2 / 3, help="ours (the default method and the live grapher): a sequence with fewer masks than this share "
+                    "of the median sequence's (a track the segmenter lost part of the way) is neither anchor nor "
+                    "positive of a triplet; it stays a negative and is labelled like the others. 0: every "
+                    "sequence; the paper's rows always use every sequence")
     backend: str = param("auto", flag="--graph-backend", choices=GRAPH_BACKENDS,
                          help="'dense': W+, W-, W, T and T^H as n x n arrays (every pair's assignment, a dense "
                               "matrix power); 'sparse': W+ and W- only on candidate pairs, sparse W and T, walks "

@@ -86,6 +86,32 @@ def random_walk_triplets(walk: np.ndarray, weights: np.ndarray, n_triplets: int,
     return Triplets(anchor, positive, negative, confidence(weights, anchor, positive, negative))
 
 
+def partial_tracks(mask_counts: np.ndarray, share: float) -> np.ndarray:
+    """(n,) True for each sequence with fewer masks than ``share`` times the median sequence's: a track the
+    segmenter lost part of the way (0 marks none).
+
+    Its viewpoint histogram covers only part of the object's views, so it shares global clusters with other
+    categories by chance: on the Kinect turntable with automatic segmentation, the 27 such sequences of 159
+    (share 2/3) took part in 69-82% of the graph's weight between categories, against 25-42% of all of it."""
+    counts = np.asarray(mask_counts, dtype=np.float64)
+    if not 0.0 <= share < 1.0:
+        raise ValueError(f"the share of the median track length must be in [0, 1), got {share}")
+    if share == 0.0 or len(counts) == 0:
+        return np.zeros(len(counts), dtype=bool)
+    return counts < share * np.median(counts)
+
+
+def without_partial_tracks(triplets: Triplets, partial: np.ndarray) -> Triplets:
+    """The sequence triplets whose anchor and positive are both whole tracks (see :func:`partial_tracks`); a
+    partial track stays a negative, and is still embedded and labelled."""
+    partial = np.asarray(partial, dtype=bool)
+    keep = ~(partial[triplets.anchor] | partial[triplets.positive])
+    if not keep.any():
+        raise ValueError(f"every one of the {len(keep)} triplets has a partial track as anchor or positive")
+    return Triplets(triplets.anchor[keep], triplets.positive[keep], triplets.negative[keep],
+                    triplets.confidence[keep])
+
+
 # ---------------------------------------------------------------- the same draws on a sparse graph
 #
 # The dense sampler draws each positive by inverting the cumulative sum of the row T^H(S, .) at a uniform u,

@@ -89,6 +89,20 @@ def test_triplets_address_masks_within_their_sequences():
     assert np.array_equal(again.positive, seq.positive)
 
 
+def test_partial_tracks_give_no_anchor_or_positive_unless_the_share_is_zero():
+    graph = incremental(sequences())   # 2 to 7 masks per sequence
+    partial = graph.mask_counts < PARAMS.partial_track_share * np.median(graph.mask_counts)
+    assert partial.any()
+    seq, masks = graph.sample_triplets(2000, seed=1)
+    assert not partial[seq.anchor].any() and not partial[seq.positive].any() and partial[seq.negative].any()
+    assert np.array_equal(graph.mask_sequence[masks.anchor], seq.anchor)
+    every = IncrementalGraph(dataclasses.replace(PARAMS, partial_track_share=0.0), refit_growth=10.0, seed=0)
+    for start in range(0, 24, 5):
+        every.add(sequences()[start:start + 5])
+    seq, _ = every.sample_triplets(2000, seed=1)
+    assert partial[seq.anchor].any() and len(seq.anchor) == 2000
+
+
 def test_labels_keep_their_ids_across_refreshes():
     graph = incremental(sequences())
     first = graph.relabel(graph.features, 3, seed=0).sequence_labels.copy()

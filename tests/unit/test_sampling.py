@@ -4,8 +4,9 @@ from scipy import sparse
 
 from common.types import Triplets
 from services.grapher.graph import SparseWalk, sparse_transition_matrix, transition_matrix, walk_distribution
-from services.grapher.sampling import (confidence, mask_triplets, random_walk_triplets, sparse_confidence,
-                                       tracking_triplets, transitive_triplets)
+from services.grapher.sampling import (confidence, mask_triplets, partial_tracks, random_walk_triplets,
+                                       sparse_confidence, tracking_triplets, transitive_triplets,
+                                       without_partial_tracks)
 
 W = np.array([[0, 4.0, 1, 0], [4, 0, 0, 2], [1, 0, 0, 0], [0, 2, 0, 0]])
 
@@ -138,3 +139,23 @@ def test_sparse_baselines_make_the_dense_draws():
     dense = tracking_triplets(video, 5000, seed=2)
     ours = tracking_triplets(video, 5000, seed=2, dense_max_sequences=10)
     assert np.array_equal(dense.positive, ours.positive) and np.array_equal(dense.negative, ours.negative)
+
+
+def test_partial_tracks_are_those_shorter_than_a_share_of_the_median():
+    counts = np.array([24, 24, 10, 16, 15, 30])   # median (16 + 24) / 2 = 20
+    assert partial_tracks(counts, 2 / 3).tolist() == [False, False, True, False, False, False]   # below 13.33
+    assert partial_tracks(counts, 0.8).tolist() == [False, False, True, False, True, False]      # below 16
+    assert not partial_tracks(counts, 0.0).any()
+    with pytest.raises(ValueError, match="share"):
+        partial_tracks(counts, 1.0)
+
+
+def test_partial_tracks_are_neither_anchor_nor_positive_but_stay_negatives():
+    triplets = Triplets(np.array([0, 2, 1, 3, 1]), np.array([1, 0, 2, 0, 3]), np.array([2, 1, 0, 2, 2]),
+                        np.array([0.1, 0.2, 0.3, 0.4, 0.5]))
+    partial = np.array([False, False, True, False])
+    kept = without_partial_tracks(triplets, partial)
+    assert kept.anchor.tolist() == [0, 3, 1] and kept.positive.tolist() == [1, 0, 3]
+    assert kept.negative.tolist() == [2, 2, 2] and np.allclose(kept.confidence, [0.1, 0.4, 0.5])
+    with pytest.raises(ValueError, match="every one of the 5 triplets"):
+        without_partial_tracks(triplets, np.array([True, True, True, False]))
