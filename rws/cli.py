@@ -56,13 +56,10 @@ def cmd_synth(args) -> int:
 
 
 def add_eval_parser(sub) -> None:
-    from rws.params import MethodParams
     from services.featurizer.featurize import FeaturizerParams
-    from services.grapher.params import GraphParams, PartitionParams
     from services.recorder.datasets import dataset_names
     from services.recorder.ros2.params import BAG_FIELDS, Ros2Params
     from services.tracker.live import LiveTrackParams
-    from services.trainer.params import TrainParams
     p = sub.add_parser("eval", help="run the paper's experiment on a recording and write its tables",
                        description="Segment, track and featurize a recording, then compare features + k-means, "
                                    "DEC, DeepCluster, tracking, transitive invariance, the paper's random-walk "
@@ -102,22 +99,35 @@ def add_eval_parser(sub) -> None:
                              "'rws[distributed]'), the same features as in this process")
     spread.add_argument("--dask-workers", type=positive_int, metavar="N",
                         help="run the CNN on a local Dask cluster of N worker processes, one thread each")
-    add_params(p, GraphParams, only=EVAL_GRAPH)
-    add_params(p, MethodParams, only=EVAL_METHODS)
-    add_params(p, TrainParams, only=EVAL_TRAIN)
-    add_params(p.add_argument_group("the default method's sequence partition"), PartitionParams)
+    add_method_flags(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def add_method_flags(parser) -> None:
+    """The compared methods' flags of rws eval (also benches/bench_methods.py's)."""
+    from rws.params import MethodParams
+    from services.grapher.params import GraphParams, PartitionParams
+    from services.trainer.params import TrainParams
+    add_params(parser, GraphParams, only=EVAL_GRAPH)
+    add_params(parser, MethodParams, only=EVAL_METHODS)
+    add_params(parser, TrainParams, only=EVAL_TRAIN)
+    add_params(parser.add_argument_group("the default method's sequence partition"), PartitionParams)
+
+
+def method_params_from_args(args):
+    """MethodParams from the flags of :func:`add_method_flags`."""
+    from rws.params import MethodParams
+    from services.grapher.params import GraphParams, PartitionParams
+    from services.trainer.params import TrainParams
+    return params_from_args(MethodParams, args, only=EVAL_METHODS,
+                            base=MethodParams(graph=params_from_args(GraphParams, args, only=EVAL_GRAPH),
+                                              train=params_from_args(TrainParams, args, only=EVAL_TRAIN),
+                                              partition=params_from_args(PartitionParams, args)))
 
 
 def _eval_options(args):
     from rws.experiment import EvalOptions
-    from rws.params import MethodParams
-    from services.grapher.params import GraphParams, PartitionParams
-    from services.trainer.params import TrainParams
-    methods = params_from_args(MethodParams, args, only=EVAL_METHODS,
-                               base=MethodParams(graph=params_from_args(GraphParams, args, only=EVAL_GRAPH),
-                                                 train=params_from_args(TrainParams, args, only=EVAL_TRAIN),
-                                                 partition=params_from_args(PartitionParams, args)))
+    methods = method_params_from_args(args)
     modes = ("given", "auto") if args.seg == "both" else (args.seg,)
     return EvalOptions(segmentations=modes, seeds=tuple(range(args.seeds)), n_categories=args.categories,
                        extractor=args.extractor, methods=methods, min_sequence_length=args.min_sequence_length,
