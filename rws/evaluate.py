@@ -286,9 +286,10 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
     """Category label of every mask under one compared method, for one seed.
 
     ``trained`` (one dict per seed) keeps each trained Gamma(Phi); with
-    ``--no-cancel-false-negatives --partial-track-share 0``
-    rws-sequence-spectral clusters the very embedding rws-weighted trains
-    (same triplets, same seed), which is then trained once.
+    ``--no-cancel-false-negatives`` and no partial track (always so with
+    given masks, or with ``--partial-track-share 0``) rws-sequence-spectral
+    clusters the very embedding rws-weighted trains (same triplets, same
+    seed), which is then trained once.
     """
     # the paper's rows train as the paper does; only ours cancels false negatives (TrainParams says how) and
     # leaves partial tracks out of anchors and positives (GraphParams.partial_track_share)
@@ -296,6 +297,7 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
     train = TrainParams(**{**asdict(params.train), "seed": seed,
                            "cancel_false_negatives": ours and params.train.cancel_false_negatives})
     n = params.n_triplets
+    partial_left_out = False
     trained = {} if trained is None else trained
     if method == "kmeans":
         return category_labels(masks.features, n_categories, seed=seed, n_init=params.kmeans_n_init)
@@ -318,13 +320,13 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
             train.loss = "standard"
         if ours:
             partial = partial_tracks(np.bincount(masks.sequence_index), params.graph.partial_track_share)
-            triplets = without_partial_tracks(triplets, partial)
+            partial_left_out = bool(partial.any())
+            triplets = without_partial_tracks(triplets, partial) if partial_left_out else triplets
     else:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    # without cancelling or the partial-track rule, ours clusters the very Gamma rws-weighted trains (same
-    # triplets, same seed): trained once
-    same_as_weighted = not train.cancel_false_negatives and params.graph.partial_track_share == 0
-    gamma = "rws-weighted" if ours and same_as_weighted else method
+    # without cancelling and with no partial track left out, ours clusters the very Gamma rws-weighted trains
+    # (same triplets, same seed): trained once
+    gamma = "rws-weighted" if ours and not train.cancel_false_negatives and not partial_left_out else method
     if gamma not in trained:
         trained[gamma] = _trained_embedding(masks, triplets, train, seed)
     if ours:

@@ -2,7 +2,10 @@
 import numpy as np
 import pytest
 
-from rws.evaluate import MATCHING_METHODS, METHODS, MaskSet, MethodParams, matching_scores, run_methods
+from dataclasses import replace
+
+from rws.evaluate import (MATCHING_METHODS, METHODS, MaskSet, MethodParams, build_graph, matching_scores, method_labels,
+                          run_methods)
 from services.trainer.projection import TrainParams
 
 FAST = MethodParams(n_triplets=600, train=TrainParams(epochs=1))
@@ -50,6 +53,27 @@ def test_seeded_methods_repeat_exactly():
     a, _, _ = run_methods(masks, 3, seeds=[3], params=FAST, methods=["rws-weighted"])
     b, _, _ = run_methods(masks, 3, seeds=[3], params=FAST, methods=["rws-weighted"])
     assert a == b
+
+
+def _trained_after_weighted_and_ours(masks: MaskSet, params: MethodParams) -> set[str]:
+    graph = build_graph(masks.features, masks.sequence_index, params.graph, seed=0)
+    trained: dict = {}
+    for method in ("rws-weighted", "rws-sequence-spectral"):
+        method_labels(method, masks, graph, graph.with_binary(True, params.graph.horizon), 3, params, 0, trained)
+    return set(trained)
+
+
+def test_ours_without_cancelling_reuses_the_weighted_gamma_only_when_no_partial_track_is_left_out():
+    params = replace(FAST, train=replace(FAST.train, cancel_false_negatives=False))
+    whole = blob_masks()                                        # every sequence has 6 masks
+    assert _trained_after_weighted_and_ours(whole, params) == {"rws-weighted"}
+    keep = ~((whole.sequence_index == 0) & (whole.frame_index >= 2))   # sequence 0 keeps 2 of 6: partial
+    cut = MaskSet(whole.features[keep], whole.sequence_index[keep], whole.video_index[keep], whole.frame_index[keep],
+                  whole.category[keep], whole.instance[keep], whole.thumbnails[keep], whole.sequence_ids,
+                  whole.video_ids)
+    assert _trained_after_weighted_and_ours(cut, params) == {"rws-weighted", "rws-sequence-spectral"}
+    every = replace(params, graph=replace(params.graph, partial_track_share=0.0))
+    assert _trained_after_weighted_and_ours(cut, every) == {"rws-weighted"}
 
 
 def test_more_categories_than_sequences_is_a_clear_error():
