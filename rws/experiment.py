@@ -18,7 +18,7 @@ from common.types import Frame, GroundTruth
 from services.featurizer.featurize import FeaturizerParams, extractor_from_params
 from services.recorder.datasets import open_dataset
 from services.segmenter.segment import SegmenterParams
-from services.tracker.tracking import MIN_TRACK_LENGTH
+from services.tracker.tracking import MAX_MASKS_A_FRAME_JOINED, MIN_TRACK_LENGTH
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +137,8 @@ def _evaluate(source: Source, options: EvalOptions, extractor, featurized_on: st
             if source.cache_path is not None and options.cache_dir is not None:
                 key = feature_cache_key(source.cache_path, segmentation, extractor,
                                         {"segmenter": repr(options.segmenter), "min_len": options.min_sequence_length,
-                                         **({"join_touching": True} if segmentation == "auto" and options.join_touching
+                                         **({"join_touching": True, "max_masks_a_frame_joined": MAX_MASKS_A_FRAME_JOINED}
+                                            if segmentation == "auto" and options.join_touching
                                             else {}),
                                          **source.cache_extra})
                 masks, cached = cached_masks(options.cache_dir, key, build)

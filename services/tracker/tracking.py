@@ -12,11 +12,15 @@ as two masks in every frame, so two tracks. Tracks of one video that touch in
 the image in most of the frames they share are then joined into one sequence
 (:func:`touching_groups`): parts of one object stay in contact as it turns
 or the camera moves. Two objects standing against each other stay in contact
-too, so this trades some sequences of two objects for whole ones; the README
+too, so this trades some sequences of two objects for whole ones. A group with
+more than two of its masks in one frame is left unjoined: in clutter such groups
+are mostly several objects standing together, chained through their contacts,
+where the parts of one object come as at most two masks at a time. The README
 gives the measured effect.
 """
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -48,6 +52,13 @@ CONTACT_PER_SQRT_AREA = 0.5    # ... at least this times the square root of the 
 MIN_CONTACT_FRACTION = 0.8     # of the shared frames, in which the two tracks must touch
 MIN_SHARED_FRAMES = 4
 MAX_COMPARED_FRAMES = 64     # evenly spaced shared frames compared, at most
+# A group of touching tracks is joined only if no frame holds more than this many of its masks. On the masks rws eval
+# collects (ours, K = 10, 5 seeds): tabletop ACC 71.4 -> 76.5 and purity 0.951 -> 0.980, while the turntables'
+# sequences stay bit for bit (their groups of three are one object's parts seen in turn). In the tabletop's
+# tracks, 8 of the 13 groups of three or more held several objects, all chained by contacts. Leaving every group of
+# more than two tracks unjoined gave the tabletop 75.4 but split turntable objects (ideal turntable 94.0 -> 91.1,
+# 10 seeds); joining at most pairs, by strongest contact, gave 71.8 on the tabletop (re-tracking script).
+MAX_MASKS_A_FRAME_JOINED = 2
 
 
 def box_iou(boxes_a: np.ndarray, boxes_b: np.ndarray) -> np.ndarray:
@@ -136,6 +147,12 @@ def touching_groups(sequences: list[Sequence], linked: Callable[[int, int], bool
     for i in range(len(sequences)):
         groups.setdefault(root(i), []).append(i)
     return sorted(groups.values())
+
+
+def most_masks_in_a_frame(sequences: list[Sequence]) -> int:
+    """The largest number of masks that the given tracks hold in any one frame (0 for no masks)."""
+    counts = Counter(segment.frame_index for sequence in sequences for segment in sequence.segments)
+    return max(counts.values(), default=0)
 
 
 def join_sequences(sequences: list[Sequence]) -> Sequence:
@@ -247,7 +264,9 @@ class VideoTracks:
         (:func:`tracks_touch`), for automatic segmentation: a kept track
         (``min_length`` or longer) that closes is held while it touches a
         track that is still open (directly or through other held tracks),
-        then released, joined with the tracks it touches.
+        then released, joined with the tracks it touches unless more than
+        ``MAX_MASKS_A_FRAME_JOINED`` of their masks share a frame (then each
+        on its own).
 
     :meth:`add` returns the sequences that closed with that frame,
     :meth:`finish` the rest; each comes as (sequence, payloads in mask order).
@@ -329,6 +348,8 @@ class VideoTracks:
         for group in groups:
             if group[-1] >= len(self._held):     # an open track in the group
                 held.extend(self._held[i] for i in group if i < len(self._held))
+            elif most_masks_in_a_frame([self._held[i] for i in group]) > MAX_MASKS_A_FRAME_JOINED:
+                out.extend(self._held[i] for i in group)    # likely several objects chained by contact: not joined
             else:
                 members = [self._held[i] for i in group]
                 out.append(join_sequences(members) if len(members) > 1 else members[0])

@@ -160,6 +160,24 @@ def test_video_tracks_join_the_parts_of_one_object_and_hold_a_part_until_the_oth
     assert emitted[7] == 1 and sorted(len(s) for s, _ in plain.finish()) == [12, 12]
 
 
+def test_video_tracks_leave_three_touching_masks_of_one_frame_unjoined_but_join_parts_seen_in_turn():
+    # three 20 x 20 masks in a row in every frame, each touching the next: objects standing together
+    tracks = VideoTracks("v", min_length=3, join_touching=True)
+    for f in range(10):
+        segments = [seg(f, (0, 0, 20, 20)), seg(f, (20, 0, 40, 20)), seg(f, (40, 0, 60, 20))]
+        assert tracks.add(f, segments, list(range(3))) == []
+    out = tracks.finish()
+    assert sorted(len(sequence) for sequence, _ in out) == [10, 10, 10]
+    assert sorted(payloads[0] for _, payloads in out) == [0, 1, 2]      # each mask stays with its own track
+    # one object's body with a part on its right for frames 0-4 and another on its left for frames 5-9: three
+    # tracks, at most two masks a frame, so one sequence of 20 masks
+    turning = VideoTracks("v", min_length=3, join_touching=True)
+    for f in range(10):
+        part = seg(f, (40, 0, 60, 20)) if f < 5 else seg(f, (0, 0, 20, 20))
+        turning.add(f, [seg(f, (20, 0, 40, 20)), part], [0, 1])
+    assert [len(sequence) for sequence, _ in turning.finish()] == [20]
+
+
 def test_a_held_track_that_touches_no_open_track_is_released_when_it_closes():
     tracks = VideoTracks("v", min_length=3, join_touching=True)
     released = []
