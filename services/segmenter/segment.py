@@ -33,8 +33,10 @@ five steps, each a small function in :mod:`.cleanup`, :mod:`.geometry` or
    instead of an eigen-decomposition, and it is deterministic.
 5. Project the segments to pixels, run ``cv2.watershed`` on the colour image
    seeded by them and by the removed background, merge adjacent parts with
-   similar colour that are depth-continuous across their watershed line, and
-   drop segments under ``min_segment_pixels``.  Removed background that the
+   similar colour that are depth-continuous across their watershed line, merge
+   parts of any colour whose shared line is long and depth-continuous (a mug's
+   inside and outer wall, cut along the rim: ``merge_rim_ratio``), and drop
+   segments under ``min_segment_pixels``.  Removed background that the
    segments enclose (a plate's floor, within the table's band) is left to the
    watershed, and the parts around one such floor merge
    (``free_enclosed_background``, ``merge_enclosing``).  Segments cut by the
@@ -128,6 +130,14 @@ class SegmenterParams:
                                                     "(dimensionless): shading varies lightness.")
     merge_min_boundary_px: int = param(5, help="Segments merge only if their shared watershed line is at "
                                                "least this long (px).")
+    # 2.0 against 1.5 and 3.0 on benches/bench_sensor.py (ideal and kinect) and the automatic-segmentation ACC of
+    # the three synthetic recordings: the README's "A mug's inside and outer wall" has the figures.
+    merge_rim_ratio: float = param(2.0, help="Adjacent segments merge whatever their colours if their shared line "
+                                             "is at least this times the square root of the smaller one's area "
+                                             "and depth-continuous: a mug or bowl cut along its rim into its "
+                                             "inside and outer wall; 0 = off.")
+    merge_rim_continuity: float = param(0.9, help="merge_rim_ratio: the share of the line's crossings that must be "
+                                                  "depth-continuous.")
     min_segment_pixels: int = param(150, help="Segments with fewer pixels (count) are dropped as noise.")
     fill_depth_holes: bool = param(True, help="Before plane removal, fill holes of missing depth of at most "
                                               "max_fill_pixels, and sparse readings (see "
@@ -234,7 +244,8 @@ def segment_frame(frame: Frame, params: SegmenterParams = SegmenterParams()) -> 
     regions = cv2.watershed(cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR), markers)
     merged = merge_similar(regions, frame.color, depth_m, params.merge_color_distance,
                            params.merge_lightness_weight, params.depth_step_m,
-                           params.merge_min_boundary_px, enclosed if params.merge_enclosing else None)
+                           params.merge_min_boundary_px, enclosed if params.merge_enclosing else None,
+                           params.merge_rim_ratio, params.merge_rim_continuity)
 
     far = support_depth if params.drop_far_top_segments else np.inf
     segments = []

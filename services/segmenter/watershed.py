@@ -101,7 +101,8 @@ def crossings(regions: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, ...
 
 def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarray,
                   color_distance: float, lightness_weight: float, max_depth_step_m: float,
-                  min_boundary_px: int, enclosed: np.ndarray | None = None) -> np.ndarray:
+                  min_boundary_px: int, enclosed: np.ndarray | None = None, rim_ratio: float = 0.0,
+                  rim_continuity: float = 0.9) -> np.ndarray:
     """Merge watershed regions that are one object cut by the convexity test.
 
     Regions a, b merge when their shared watershed line has at least
@@ -113,6 +114,12 @@ def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarra
     Regions that each flooded at least ``min_boundary_px`` pixels of one
     component of ``enclosed`` (:func:`enclosed_background`) merge too,
     whatever their colours: the pieces of a plate's rim around its floor.
+    With ``rim_ratio`` > 0, regions also merge whatever their colours when their
+    line is at least ``rim_ratio`` times the square root of the smaller region's
+    area and at least ``rim_continuity`` of its crossings are depth-continuous:
+    a mug seen from above, cut along its rim into its inside and its outer wall
+    (concave against each other, of different shading); two objects side by side
+    share a short line, and one in front of another a depth step.
     Line pixels between merged regions join them, and line pixels with a
     single segment around join that segment.
 
@@ -133,6 +140,9 @@ def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarra
     diff = (mean[pa] - mean[pb]) * [lightness_weight, 1.0, 1.0]
     merge = ((length >= min_boundary_px) & (np.linalg.norm(diff, axis=1) <= color_distance)
              & (continuous >= 0.5 * length))
+    if rim_ratio > 0:
+        merge |= ((pa >= 2) & (length >= np.maximum(min_boundary_px, rim_ratio * np.sqrt(np.minimum(size[pa], size[pb]))))
+                  & (continuous >= rim_continuity * length))
 
     pa, pb = pa[merge], pb[merge]
     if enclosed is not None and enclosed.max() > 0:

@@ -76,6 +76,24 @@ def test_parts_that_flood_one_enclosed_floor_merge_whatever_their_colours():
     assert joined.max() == 1 and np.all(joined[regions >= 2] == 1)
 
 
+def test_parts_along_a_long_depth_continuous_line_merge_with_the_rim_rule():
+    # A mug seen from above as a watershed result: its inside (region 2, dark, a 10 x 20 block) above its outer
+    # wall (region 3, light, 10 x 20), a 20-pixel line (-1) between them; the table is region 1.
+    regions = np.ones((30, 30), np.int32)
+    regions[4:14, 5:25], regions[15:25, 5:25], regions[14, 5:25] = 2, 3, -1
+    color = np.zeros((30, 30, 3), np.uint8)
+    color[regions == 2], color[regions == 3] = (40, 60, 40), (120, 200, 120)   # shading: far apart in CIELAB
+    flat = np.full((30, 30), 1.0, np.float32)
+    # the line is 20 px; sqrt of the smaller area (200 px) is 14.1: a ratio of 1.41
+    assert merge_similar(regions, color, flat, 12.0, 0.3, 0.02, 5).max() == 2        # colours too far apart
+    assert merge_similar(regions, color, flat, 12.0, 0.3, 0.02, 5, rim_ratio=1.4).max() == 1
+    assert merge_similar(regions, color, flat, 12.0, 0.3, 0.02, 5, rim_ratio=1.5).max() == 2   # line too short
+    # one in front of the other (a 10 cm step across the line): not merged
+    step = flat.copy()
+    step[regions == 3] = 0.9
+    assert merge_similar(regions, color, step, 12.0, 0.3, 0.02, 5, rim_ratio=1.4).max() == 2
+
+
 def test_far_segment_cut_by_the_top_edge_is_dropped_and_near_objects_kept():
     # Camera 0.8 m from the origin, 30 degrees down: its top image row meets a 0.4 m tall box 1.7 m ahead
     # at about 0.23 m, so that box is cut by the top edge and lies beyond most of the floor.
