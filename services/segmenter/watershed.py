@@ -141,8 +141,8 @@ def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarra
     merge = ((length >= min_boundary_px) & (np.linalg.norm(diff, axis=1) <= color_distance)
              & (continuous >= 0.5 * length))
     if rim_ratio > 0:
-        merge |= ((pa >= 2) & (length >= np.maximum(min_boundary_px, rim_ratio * np.sqrt(np.minimum(size[pa], size[pb]))))
-                  & (continuous >= rim_continuity * length))
+        long_line = length >= np.maximum(min_boundary_px, rim_ratio * np.sqrt(np.minimum(size[pa], size[pb])))
+        merge |= (pa >= 2) & long_line & (continuous >= rim_continuity * length)
 
     pa, pb = pa[merge], pb[merge]
     if enclosed is not None and enclosed.max() > 0:
