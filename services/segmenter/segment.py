@@ -35,7 +35,9 @@ five steps, each a small function in :mod:`.cleanup`, :mod:`.geometry` or
    seeded by them and by the removed background, merge adjacent parts with
    similar colour that are depth-continuous across their watershed line, merge
    parts of any colour whose shared line is long and depth-continuous (a mug's
-   inside and outer wall, cut along the rim: ``merge_rim_ratio``), and drop
+   inside and outer wall, cut along the rim: ``merge_rim_ratio``), join a
+   merged part to a neighbour whose outline it lies in and which it is behind
+   (a mug's inside behind its near rim: ``merge_nested_fraction``), and drop
    segments under ``min_segment_pixels``.  Removed background that the
    segments enclose (a plate's floor, within the table's band) is left to the
    watershed, and the parts around one such floor merge
@@ -138,6 +140,12 @@ class SegmenterParams:
                                              "inside and outer wall; 0 = off.")
     merge_rim_continuity: float = param(0.9, help="merge_rim_ratio: the share of the line's crossings that must be "
                                                   "depth-continuous.")
+    # 0.15 against 0.1, 0.2 and 0.3 on benches/bench_sensor.py (ideal and kinect): the README's "A mug's inside
+    # behind its near rim" has the figures.
+    merge_nested_fraction: float = param(0.15, help="A merged segment joins a neighbour when at least this share of "
+                                                    "its pixels lies in the neighbour's convex hull (in the image) "
+                                                    "and it lies behind it across their line: a mug's or bowl's "
+                                                    "inside behind its near rim; 0 = off.")
     min_segment_pixels: int = param(150, help="Segments with fewer pixels (count) are dropped as noise.")
     fill_depth_holes: bool = param(True, help="Before plane removal, fill holes of missing depth of at most "
                                               "max_fill_pixels, and sparse readings (see "
@@ -245,7 +253,7 @@ def segment_frame(frame: Frame, params: SegmenterParams = SegmenterParams()) -> 
     merged = merge_similar(regions, frame.color, depth_m, params.merge_color_distance,
                            params.merge_lightness_weight, params.depth_step_m,
                            params.merge_min_boundary_px, enclosed if params.merge_enclosing else None,
-                           params.merge_rim_ratio, params.merge_rim_continuity)
+                           params.merge_rim_ratio, params.merge_rim_continuity, params.merge_nested_fraction)
 
     far = support_depth if params.drop_far_top_segments else np.inf
     segments = []

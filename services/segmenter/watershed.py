@@ -9,7 +9,10 @@ the surface is depth-continuous across the line: a concave fold inside one
 object, not an occlusion edge or two differently coloured objects touching.
 Background that the parts enclose in the image (a plate's floor, cut away
 with the table's plane) is left for them to flood, and the parts around one
-such floor are merged: the rim of a plate or bowl is one object.
+such floor are merged: the rim of a plate or bowl is one object.  Last, a
+merged part seen inside the outline of a neighbour (its convex hull in the
+image) and behind it joins that neighbour: the inside of a mug or bowl behind
+its near rim.
 """
 from __future__ import annotations
 
@@ -82,8 +85,8 @@ def crossings(regions: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, ...
     regions: (H, W) int32 from ``cv2.watershed`` (-1 line, 1 background,
     >= 2 segments); depth_m: (H, W) metres, 0 = none.  Returns flat arrays
     (a, b, step, centre): the segment labels left/above and right/below the
-    line pixel, the depth difference between those two pixels (NaN if one has
-    no depth) and the line pixel's flat index.
+    line pixel, the depth of the right/below pixel minus that of the left/above
+    one (NaN if one has no depth) and the line pixel's flat index.
     """
     h, w = regions.shape
     padded = np.pad(regions, 1, constant_values=_OUTSIDE)
@@ -94,15 +97,53 @@ def crossings(regions: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, ...
         before = padded[1 - dy:1 - dy + h, 1 - dx:1 - dx + w]
         after = padded[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
         hit = line & (before >= 2) & (after >= 2) & (before != after)
-        step = np.abs(depth[1 - dy:1 - dy + h, 1 - dx:1 - dx + w] - depth[1 + dy:1 + dy + h, 1 + dx:1 + dx + w])
+        step = depth[1 + dy:1 + dy + h, 1 + dx:1 + dx + w] - depth[1 - dy:1 - dy + h, 1 - dx:1 - dx + w]
         parts.append((before[hit], after[hit], step[hit], np.flatnonzero(hit)))
     return tuple(np.concatenate(column) for column in zip(*parts))
+
+
+def nested_parts(parts: np.ndarray, depth_m: np.ndarray, min_line_px: int, min_inside: float) -> np.ndarray:
+    """Pairs of adjacent parts where one is seen inside the other's outline and behind it.
+
+    parts: (H, W) int32 as from ``cv2.watershed`` (-1 line, 1 background, >= 2 parts); depth_m: (H, W)
+    metres, 0 = none. A mug's or bowl's inside, seen from above, lies largely within the convex hull (in
+    the image) of its outer wall and behind its near rim. An object in front of another lies inside the
+    other's outline too, but in front of it; two objects side by side hardly enter each other's hull. So
+    part i is nested in its neighbour o when their line has at least ``min_line_px`` crossings, at least
+    ``min_inside`` of i's pixels lie in o's convex hull, and the median depth step across the line from o
+    to i is positive (i is farther; crossings without depth do not count).
+
+    Returns (P, 2) int64 (outer, inner) part labels.
+    """
+    a, b, step, _ = crossings(parts, depth_m)
+    low, high = np.minimum(a, b), np.maximum(a, b)
+    n = int(parts.max()) + 1
+    pair, inverse, length = np.unique(low.astype(np.int64) * n + high, return_inverse=True, return_counts=True)
+    boxes = ndimage.find_objects(np.clip(parts, 0, None))
+    found = []
+    for k in np.flatnonzero(length >= min_line_px):
+        p, q = divmod(int(pair[k]), n)
+        on = inverse == k
+        from_p = np.where(a[on] == p, step[on], -step[on])      # depth of q's side minus p's
+        from_p = from_p[~np.isnan(from_p)]
+        if len(from_p) == 0 or np.median(from_p) == 0:
+            continue
+        outer, inner = (p, q) if np.median(from_p) > 0 else (q, p)
+        box = tuple(slice(min(u.start, v.start), max(u.stop, v.stop)) for u, v in zip(boxes[outer - 1], boxes[inner - 1]))
+        window = parts[box]
+        ys, xs = np.nonzero(window == outer)
+        hull = np.zeros(window.shape, np.uint8)
+        cv2.fillConvexPoly(hull, cv2.convexHull(np.column_stack([xs, ys]).astype(np.int32)), 1)
+        is_inner = window == inner
+        if np.count_nonzero(hull.astype(bool) & is_inner) >= min_inside * np.count_nonzero(is_inner):
+            found.append((outer, inner))
+    return np.array(found, dtype=np.int64).reshape(-1, 2)
 
 
 def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarray,
                   color_distance: float, lightness_weight: float, max_depth_step_m: float,
                   min_boundary_px: int, enclosed: np.ndarray | None = None, rim_ratio: float = 0.0,
-                  rim_continuity: float = 0.9) -> np.ndarray:
+                  rim_continuity: float = 0.9, nested_fraction: float = 0.0) -> np.ndarray:
     """Merge watershed regions that are one object cut by the convexity test.
 
     Regions a, b merge when their shared watershed line has at least
@@ -120,6 +161,9 @@ def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarra
     a mug seen from above, cut along its rim into its inside and its outer wall
     (concave against each other, of different shading); two objects side by side
     share a short line, and one in front of another a depth step.
+    With ``nested_fraction`` > 0, the parts merged so far then join a neighbour
+    they are nested in (:func:`nested_parts` with that ``min_inside``): a mug's
+    inside behind its near rim, whose line shows a depth step.
     Line pixels between merged regions join them, and line pixels with a
     single segment around join that segment.
 
@@ -135,7 +179,7 @@ def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarra
     low, high = np.minimum(a, b), np.maximum(a, b)
     pair, inverse = np.unique(low.astype(np.int64) * n + high, return_inverse=True)
     length = np.bincount(inverse, minlength=len(pair))
-    continuous = np.bincount(inverse, weights=~(step > max_depth_step_m) * 1.0, minlength=len(pair))
+    continuous = np.bincount(inverse, weights=~(np.abs(step) > max_depth_step_m) * 1.0, minlength=len(pair))
     pa, pb = np.divmod(pair, n)
     diff = (mean[pa] - mean[pb]) * [lightness_weight, 1.0, 1.0]
     merge = ((length >= min_boundary_px) & (np.linalg.norm(diff, axis=1) <= color_distance)
@@ -156,6 +200,14 @@ def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarra
         pa, pb = np.r_[pa, region[first][np.cumsum(first) - 1]], np.r_[pb, region]
     graph = coo_matrix((np.ones(len(pa)), (pa, pb)), shape=(n, n))
     _, component = connected_components(graph, directed=False)
+    if nested_fraction > 0:
+        # The same test on the parts merged so far, each a component labelled 2.. in the watershed's convention.
+        parts = np.where(regions >= 2, component[flat].reshape(regions.shape) + 2, regions).astype(np.int32)
+        nested = nested_parts(parts, depth_m, min_boundary_px, nested_fraction) - 2
+        if len(nested):
+            graph = coo_matrix((np.ones(len(nested)), (nested[:, 0], nested[:, 1])), shape=(n, n))
+            _, joined = connected_components(graph, directed=False)
+            component = joined[component]
     # Renumber components of segment labels (>= 2) as 1..K in label order; the rest is 0.
     is_segment = np.arange(n) >= 2
     _, first = np.unique(component[is_segment], return_inverse=True)

@@ -82,7 +82,8 @@ def test_non_convex_object_is_split_in_3d_and_merged_by_colour_watershed(step):
     assert parts >= 2  # the slab's top and the block's front meet in a concave fold
 
     assert_one_segment_per_object(segment_frame(frame), ids)
-    unmerged = segment_frame(frame, SegmenterParams(merge_color_distance=0.0))
+    # the nested-part rule joins these two parts too (the slab's top is behind the block's front, inside its hull)
+    unmerged = segment_frame(frame, SegmenterParams(merge_color_distance=0.0, merge_nested_fraction=0.0))
     assert segmentation_quality([unmerged], [ids])["n_over_segmented"] == 1
 
 

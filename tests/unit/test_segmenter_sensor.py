@@ -94,6 +94,34 @@ def test_parts_along_a_long_depth_continuous_line_merge_with_the_rim_rule():
     assert merge_similar(regions, color, step, 12.0, 0.3, 0.02, 5, rim_ratio=1.4).max() == 2
 
 
+def mug_from_above(inside_depth: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A watershed result of a mug seen from above: its inside (region 2, dark, rows 6-16 x columns 11-29, 209 px)
+    and its outer wall (region 3, light: rows 17-30 x columns 8-32 with two arms, rows 10-16 x columns 8-9 and
+    31-32, that wrap the inside's lower part), a 19-pixel line (-1, row 17) between them; the wall 1 m away."""
+    regions = np.ones((34, 40), np.int32)
+    regions[17:31, 8:33], regions[10:17, 8:10], regions[10:17, 31:33] = 3, 3, 3
+    regions[6:17, 11:30] = 2
+    regions[17, 11:30] = -1
+    color = np.zeros((34, 40, 3), np.uint8)
+    color[regions == 2], color[regions == 3] = (40, 60, 40), (120, 200, 120)   # far apart in CIELAB
+    depth = np.where(regions == 2, inside_depth, 1.0).astype(np.float32)
+    return regions, color, depth
+
+
+def test_a_part_inside_a_neighbours_outline_and_behind_it_joins_it():
+    # The wall's convex hull starts at row 10, so it holds rows 10-16 of the inside: 7 x 19 = 133 of 209 px (0.64).
+    regions, color, behind = mug_from_above(1.05)
+    assert merge_similar(regions, color, behind, 12.0, 0.3, 0.02, 5).max() == 2        # colours too far apart
+    assert merge_similar(regions, color, behind, 12.0, 0.3, 0.02, 5, nested_fraction=0.6).max() == 1
+    assert merge_similar(regions, color, behind, 12.0, 0.3, 0.02, 5, nested_fraction=0.7).max() == 2
+    # in front of the wall (an object before a larger one, which wraps it too): not joined
+    _, _, in_front = mug_from_above(0.95)
+    assert merge_similar(regions, color, in_front, 12.0, 0.3, 0.02, 5, nested_fraction=0.15).max() == 2
+    # without the arms the inside lies outside the wall's hull: two objects, one behind the other
+    regions[10:17, 8:10], regions[10:17, 31:33] = 1, 1
+    assert merge_similar(regions, color, behind, 12.0, 0.3, 0.02, 5, nested_fraction=0.15).max() == 2
+
+
 def test_far_segment_cut_by_the_top_edge_is_dropped_and_near_objects_kept():
     # Camera 0.8 m from the origin, 30 degrees down: its top image row meets a 0.4 m tall box 1.7 m ahead
     # at about 0.23 m, so that box is cut by the top edge and lies beyond most of the floor.
