@@ -3,7 +3,9 @@
 For each preset and sensor, renders a (by default reduced) recording through the MCAP writer and reader
 (colour goes through JPEG as in ``rws eval``), segments every frame single-threaded with the default
 :class:`SegmenterParams` and prints recall, precision at IoU 0.5, mean matched IoU, over/under-segmentation,
-background masks, a small/medium/large breakdown (ground-truth mask area < 1 %, 1-5 %, > 5 % of the image)
+background masks, the spread of recall and precision over the frames (median, 10th percentile, the share of
+frames where every object was found / every mask matched one), a small/medium/large breakdown (ground-truth
+mask area < 1 %, 1-5 %, > 5 % of the image)
 and the segmenter's median milliseconds per frame. ``--picture`` also draws, for each preset and sensor, the
 frames with the most errors: ground truth on the left, predicted masks on the right, outlined green where a
 mask matches an instance (IoU >= 0.5) and red where it does not, with missed instances outlined yellow.
@@ -31,7 +33,7 @@ from common.recording import iter_recording
 from services.recorder.presets import SENSORS
 from services.recorder.synth import generate, preset_config
 from common.params import add_params, params_from_args
-from services.segmenter.quality import quality_by_size, segmentation_quality
+from services.segmenter.quality import quality_by_size, quality_per_frame, segmentation_quality
 from services.segmenter.segment import SegmenterParams, segment_frame
 
 # The reduced presets: every instance, fewer frames (turntable: one video per instance, 8 frames of the
@@ -48,7 +50,9 @@ def measure(path: str, params: SegmenterParams, keep_frames: bool = False) -> di
         truths.append(truth.instance_mask)
         if keep_frames:
             colors.append(frame.color)
+    per_frame = quality_per_frame(predictions, truths)
     result = {"quality": segmentation_quality(predictions, truths), "by_size": quality_by_size(predictions, truths),
+              "per_frame": {k: v for k, v in per_frame.items() if not isinstance(v, np.ndarray)},
               "ms_median": float(np.median(ms)), "ms_p90": float(np.percentile(ms, 90))}
     if keep_frames:
         result["frames"] = (colors, predictions, truths)
@@ -141,6 +145,11 @@ def main() -> None:
                   f"{q['precision']:.3f}  mean IoU {q['mean_iou']:.3f}  over {q['over_segmentation_rate']:.3f}  "
                   f"under {q['under_segmentation_rate']:.3f}  background {q['n_background']}/{q['n_pred']}  "
                   f"segmenter {r['ms_median']:.1f} ms (p90 {r['ms_p90']:.1f})", flush=True)
+            f = r["per_frame"]
+            print(f"{'':20s}per frame: recall median {f['recall_median']:.3f} p10 {f['recall_p10']:.3f}, precision "
+                  f"median {f['precision_median']:.3f} p10 {f['precision_p10']:.3f}; every object found in "
+                  f"{100 * f['all_found']:.0f}% of frames, every mask matched in {100 * f['all_matched']:.0f}%",
+                  flush=True)
             for name, b in r["by_size"].items():
                 print(f"{'':20s}{name:6s} gt {b['n_gt']:5d} recall {b['recall']:.3f}  pred {b['n_pred']:5d} "
                       f"precision {b['precision']:.3f}  mean IoU {b['mean_iou']:.3f}", flush=True)

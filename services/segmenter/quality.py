@@ -133,6 +133,43 @@ def combine_quality(parts: list[dict]) -> dict | None:
     }
 
 
+def quality_per_frame(segments_per_frame: list[list[Segment]], gt_masks: list[np.ndarray],
+                      iou_match: float = 0.5) -> dict:
+    """Recall and precision of each frame on its own (the pairing of :func:`segmentation_quality`), and their spread.
+
+    Pooled scores hide how a failure is spread: a recall of 0.9 can be every frame missing one object in
+    ten, or one frame in ten missing all. Returns a dict:
+
+    - ``recall``, ``precision``: (n_frames,) float arrays, NaN for a frame without instances (recall) or
+      without predictions (precision);
+    - ``recall_median``, ``recall_p10``, ``precision_median``, ``precision_p10``: the median and 10th
+      percentile over the frames where each is defined (NaN if none);
+    - ``all_found``: the share of frames with instances in which every instance was matched;
+    - ``all_matched``: the share of frames with predictions in which every prediction was matched.
+    """
+    if len(segments_per_frame) != len(gt_masks):
+        raise ValueError(f"{len(segments_per_frame)} frames of segments but {len(gt_masks)} ground-truth masks")
+    per_frame = [segmentation_quality([segments], [gt_mask], iou_match)
+                 for segments, gt_mask in zip(segments_per_frame, gt_masks)]
+    recall = np.array([q["recall"] for q in per_frame], dtype=np.float64)
+    precision = np.array([q["precision"] for q in per_frame], dtype=np.float64)
+
+    def spread(values: np.ndarray, q: float) -> float:
+        defined = values[~np.isnan(values)]
+        return float(np.percentile(defined, q)) if len(defined) else float("nan")
+
+    return {"recall": recall, "precision": precision,
+            "recall_median": spread(recall, 50), "recall_p10": spread(recall, 10),
+            "precision_median": spread(precision, 50), "precision_p10": spread(precision, 10),
+            "all_found": _share(recall), "all_matched": _share(precision)}
+
+
+def _share(values: np.ndarray) -> float:
+    """Share of the defined (non-NaN) values that are 1."""
+    defined = values[~np.isnan(values)]
+    return float(np.mean(defined == 1.0)) if len(defined) else float("nan")
+
+
 #: Object-size bins of :func:`quality_by_size`: mask area as a fraction of the image, [low, high).
 SIZE_BINS = {"small": (0.0, 0.01), "medium": (0.01, 0.05), "large": (0.05, 1.01)}
 

@@ -14,7 +14,7 @@ import pytest
 
 from common.types import Segment
 from rws.testing import scenes
-from services.segmenter.quality import assign_instances, segmentation_quality
+from services.segmenter.quality import assign_instances, quality_per_frame, segmentation_quality
 from services.segmenter.segment import SegmentationError, SegmenterParams, label_convex_segments, segment_frame
 
 
@@ -195,6 +195,24 @@ def test_quality_pools_frames_and_counts_background_segments(two_instances):
     assert q["n_matched"] == 1 and q["n_background"] == 1
     with pytest.raises(ValueError, match="frames"):
         segmentation_quality([[]], [gt, gt])
+
+
+def test_quality_per_frame_scores_each_frame_alone(two_instances):
+    gt = two_instances
+    on_background = np.zeros_like(gt, dtype=bool)
+    on_background[0:4, 30:40] = True
+    frames = [masks_to_segments(gt == 1, gt == 2),          # both found: recall 1, precision 1
+              masks_to_segments(gt == 1, on_background),    # one of two found, one of two predictions right: 0.5, 0.5
+              masks_to_segments(on_background)]             # no instance: recall undefined, precision 0
+    q = quality_per_frame(frames, [gt, gt, np.zeros_like(gt)])
+    assert q["recall"][:2].tolist() == [1.0, 0.5] and np.isnan(q["recall"][2])
+    assert q["precision"].tolist() == [1.0, 0.5, 0.0]
+    assert q["recall_median"] == 0.75 and q["recall_p10"] == pytest.approx(0.55)
+    assert q["precision_median"] == 0.5 and q["precision_p10"] == pytest.approx(0.1)
+    assert q["all_found"] == 0.5 and q["all_matched"] == pytest.approx(1 / 3)
+    # pooled, the same frames give recall 3/4 and precision 3/5
+    pooled = segmentation_quality(frames, [gt, gt, np.zeros_like(gt)])
+    assert pooled["recall"] == 0.75 and pooled["precision"] == 0.6
 
 
 def test_assign_instances_takes_the_majority_instance(two_instances):
