@@ -139,7 +139,7 @@ def _eval_options(args):
 
 def print_tables(results: dict) -> None:
     from rws.evaluate import DEFAULT_METHOD, MATCHING_METHODS, METHODS
-    from rws.report import MATCHING_TITLES, METHOD_TITLES, format_summary, format_counts
+    from rws.report import MATCHING_TITLES, METHOD_TITLES, format_summary, format_counts, segmentation_lines
     for mode, r in results["modes"].items():
         print(f"\n{mode} segmentation: {r['n_masks']} masks, {r['n_sequences']} sequences, "
               f"{r['n_videos']} videos; skipped: {format_counts(r['skipped'])}")
@@ -163,8 +163,7 @@ def print_tables(results: dict) -> None:
         print("Table II (best f_0.5): " + ", ".join(
             f"{MATCHING_TITLES[m]} {r['matching'][m]['f_beta']:.3f}" for m in MATCHING_METHODS))
         if r.get("segmentation"):
-            print("segmentation: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
-                                               for k, v in r["segmentation"].items()))
+            print("\n".join(segmentation_lines(r["segmentation"])))
 
 
 def cmd_eval(args) -> int:

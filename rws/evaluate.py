@@ -32,7 +32,8 @@ from services.grapher.labels import category_labels, label_masks
 from services.grapher.partition import estimate_categories
 from services.grapher.sampling import (mask_triplets, partial_tracks, random_walk_triplets, tracking_triplets,
                                        transitive_triplets, without_partial_tracks)
-from services.segmenter.quality import assign_instances, combine_quality, segmentation_quality
+from services.segmenter.quality import (assign_instances, combine_by_size, combine_quality, per_frame_summary,
+                                       quality_by_size, quality_per_frame, segmentation_quality)
 from services.segmenter.segment import SegmenterParams, segment_frame
 from services.tracker.tracking import MIN_TRACK_LENGTH, VideoTracks
 from services.trainer.baselines import dec_labels, deepcluster_labels
@@ -170,6 +171,9 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     quality_segments: list[list[Segment]] = []
     quality_masks: list[np.ndarray] = []
     quality_parts: list[dict] = []
+    size_parts: list[dict] = []
+    frame_recall: list[np.ndarray] = []
+    frame_precision: list[np.ndarray] = []
 
     # an extractor that can submit (rws.distributed) runs its batches elsewhere while this loop goes on;
     # the futures are read back in order at the end
@@ -201,6 +205,10 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     def flush_quality() -> None:
         if quality_segments:
             quality_parts.append(segmentation_quality(quality_segments, quality_masks))
+            size_parts.append(quality_by_size(quality_segments, quality_masks))
+            per_frame = quality_per_frame(quality_segments, quality_masks)
+            frame_recall.append(per_frame["recall"])
+            frame_precision.append(per_frame["precision"])
             quality_segments.clear()
             quality_masks.clear()
 
@@ -269,9 +277,12 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     table = np.array(rows, dtype=np.int64)
     if submit is not None:
         features = [future.result() for future in features]
+    quality = combine_quality(quality_parts)
+    if quality is not None:   # pooled, then per object size and the spread over the frames
+        quality["by_size"] = combine_by_size(size_parts)
+        quality["per_frame"] = per_frame_summary(np.concatenate(frame_recall), np.concatenate(frame_precision))
     return MaskSet(np.concatenate(features).astype(np.float32), table[:, 0], table[:, 1], table[:, 2],
-                   table[:, 3], table[:, 4], np.stack(thumbnails), sequence_ids, video_ids, dict(skipped),
-                   combine_quality(quality_parts))
+                   table[:, 3], table[:, 4], np.stack(thumbnails), sequence_ids, video_ids, dict(skipped), quality)
 
 
 def _trained_embedding(masks: MaskSet, triplets: Triplets, params: TrainParams, seed: int) -> np.ndarray:

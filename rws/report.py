@@ -45,6 +45,25 @@ def format_counts(counts: dict) -> str:
     return ", ".join(f"{n} {what}" for what, n in counts.items()) if counts else "nothing"
 
 
+def segmentation_lines(quality: dict) -> list[str]:
+    """The segmentation scores of one mode as text lines: pooled over the frames, then (where the masks were
+    collected with them) per object size and the spread over the frames."""
+    pooled = {k: v for k, v in quality.items() if not isinstance(v, dict)}
+    lines = ["segmentation vs ground truth: " + ", ".join(
+        f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in pooled.items())]
+    if quality.get("by_size"):
+        lines.append("by object size (area < 1% / 1-5% / > 5% of the frame): " + "; ".join(
+            f"{name} {b['n_gt']} instances, recall {b['recall']:.3f}, precision {b['precision']:.3f}, "
+            f"mean IoU {b['mean_iou']:.3f}" for name, b in quality["by_size"].items()))
+    if quality.get("per_frame"):
+        f = quality["per_frame"]
+        lines.append(f"per frame: recall median {f['recall_median']:.3f} (10th percentile {f['recall_p10']:.3f}), "
+                     f"precision median {f['precision_median']:.3f} ({f['precision_p10']:.3f}); every object "
+                     f"found in {100 * f['all_found']:.0f}% of frames, every mask matched in "
+                     f"{100 * f['all_matched']:.0f}%")
+    return lines
+
+
 def format_timings(timings: dict) -> str:
     """Seconds per step with readable names: 'graph 1.2 s, Ours (weighted graph) 17.9 s per run, ...'."""
     parts = []
@@ -87,9 +106,7 @@ def markdown_report(results: dict, pictures: dict[str, list[str]]) -> str:
         lines.append(f"- {mode}: {r['n_masks']} masks in {r['n_sequences']} sequences of {r['n_videos']} videos"
                      f" ({r['n_scored']} scored); skipped: {format_counts(r['skipped'])}")
         if r.get("segmentation"):
-            q = r["segmentation"]
-            lines.append("  - segmentation vs ground truth: " + ", ".join(
-                f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in q.items()))
+            lines += [f"  - {line}" for line in segmentation_lines(r["segmentation"])]
     lines += ["", "## Timings (seconds)", ""]
     for mode in modes:
         t = results["modes"][mode]["timings"]

@@ -153,21 +153,25 @@ def quality_per_frame(segments_per_frame: list[list[Segment]], gt_masks: list[np
                  for segments, gt_mask in zip(segments_per_frame, gt_masks)]
     recall = np.array([q["recall"] for q in per_frame], dtype=np.float64)
     precision = np.array([q["precision"] for q in per_frame], dtype=np.float64)
+    return {"recall": recall, "precision": precision, **per_frame_summary(recall, precision)}
+
+
+def per_frame_summary(recall: np.ndarray, precision: np.ndarray) -> dict:
+    """The summary keys of :func:`quality_per_frame` from its per-frame arrays (e.g. of several chunks of
+    frames, concatenated)."""
+    recall, precision = np.asarray(recall, dtype=np.float64), np.asarray(precision, dtype=np.float64)
 
     def spread(values: np.ndarray, q: float) -> float:
         defined = values[~np.isnan(values)]
         return float(np.percentile(defined, q)) if len(defined) else float("nan")
 
-    return {"recall": recall, "precision": precision,
-            "recall_median": spread(recall, 50), "recall_p10": spread(recall, 10),
+    def share_of_ones(values: np.ndarray) -> float:
+        defined = values[~np.isnan(values)]
+        return float(np.mean(defined == 1.0)) if len(defined) else float("nan")
+
+    return {"recall_median": spread(recall, 50), "recall_p10": spread(recall, 10),
             "precision_median": spread(precision, 50), "precision_p10": spread(precision, 10),
-            "all_found": _share(recall), "all_matched": _share(precision)}
-
-
-def _share(values: np.ndarray) -> float:
-    """Share of the defined (non-NaN) values that are 1."""
-    defined = values[~np.isnan(values)]
-    return float(np.mean(defined == 1.0)) if len(defined) else float("nan")
+            "all_found": share_of_ones(recall), "all_matched": share_of_ones(precision)}
 
 
 #: Object-size bins of :func:`quality_by_size`: mask area as a fraction of the image, [low, high).
@@ -179,9 +183,9 @@ def quality_by_size(segments_per_frame: list[list[Segment]], gt_masks: list[np.n
     """Recall, precision and mean matched IoU per object size, with the pairing of :func:`segmentation_quality`.
 
     A ground-truth instance falls in the bin of its visible area (fraction of the frame's pixels), a
-    predicted segment in the bin of its own area. Returns {bin: {"n_gt", "n_pred", "recall", "precision",
-    "mean_iou"}}; recall counts the bin's instances that are matched, precision the bin's predictions that
-    are, mean_iou is over the bin's matched instances.
+    predicted segment in the bin of its own area. Returns {bin: {"n_gt", "n_pred", "n_gt_matched",
+    "n_pred_matched", "recall", "precision", "mean_iou"}}; recall counts the bin's instances that are matched,
+    precision the bin's predictions that are, mean_iou is over the bin's matched instances.
     """
     out = {name: {"n_gt": 0, "n_pred": 0, "gt_matched": 0, "pred_matched": 0, "iou": []} for name in bins}
 
@@ -205,7 +209,24 @@ def quality_by_size(segments_per_frame: list[list[Segment]], gt_masks: list[np.n
                 out[gt_bin[r]]["gt_matched"] += 1
                 out[gt_bin[r]]["iou"].append(float(iou[r, c]))
                 out[pred_bin[c]]["pred_matched"] += 1
-    return {name: {"n_gt": v["n_gt"], "n_pred": v["n_pred"], "recall": _rate(v["gt_matched"], v["n_gt"]),
+    return {name: {"n_gt": v["n_gt"], "n_pred": v["n_pred"], "n_gt_matched": v["gt_matched"],
+                   "n_pred_matched": v["pred_matched"], "recall": _rate(v["gt_matched"], v["n_gt"]),
                    "precision": _rate(v["pred_matched"], v["n_pred"]),
                    "mean_iou": float(np.mean(v["iou"])) if v["iou"] else float("nan")}
             for name, v in out.items()}
+
+
+def combine_by_size(parts: list[dict]) -> dict | None:
+    """Pool several :func:`quality_by_size` results (of successive chunks of frames) into the result over all
+    their frames; None for no parts."""
+    if not parts:
+        return None
+    out = {}
+    for name in parts[0]:
+        bins = [p[name] for p in parts]
+        counts = {k: sum(b[k] for b in bins) for k in ("n_gt", "n_pred", "n_gt_matched", "n_pred_matched")}
+        iou_sum = sum(b["mean_iou"] * b["n_gt_matched"] for b in bins if b["n_gt_matched"])
+        out[name] = {**counts, "recall": _rate(counts["n_gt_matched"], counts["n_gt"]),
+                     "precision": _rate(counts["n_pred_matched"], counts["n_pred"]),
+                     "mean_iou": iou_sum / counts["n_gt_matched"] if counts["n_gt_matched"] else float("nan")}
+    return out

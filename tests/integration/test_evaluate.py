@@ -139,6 +139,11 @@ def test_eval_on_a_published_layout_in_both_modes(rendered_turntable, tmp_path, 
     # auto: every frame segmented from depth and scored against the data set's masks
     assert auto["segmentation"]["n_frames"] == 32 and auto["segmentation"]["n_gt"] == 32
     assert auto["segmentation"]["recall"] > 0.5
+    # the same scores per object size (every instance in one bin) and per frame (one object a frame here)
+    by_size, per_frame = auto["segmentation"]["by_size"], auto["segmentation"]["per_frame"]
+    assert sum(b["n_gt"] for b in by_size.values()) == 32
+    assert sum(b["n_gt_matched"] for b in by_size.values()) == auto["segmentation"]["n_matched"]
+    assert per_frame["all_found"] == pytest.approx(auto["segmentation"]["recall"])
     for mode in (given, auto):
         assert set(mode["methods"]) == set(METHODS)      # the paper's six rows and the four added since
 

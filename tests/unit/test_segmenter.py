@@ -14,7 +14,8 @@ import pytest
 
 from common.types import Segment
 from rws.testing import scenes
-from services.segmenter.quality import assign_instances, quality_per_frame, segmentation_quality
+from services.segmenter.quality import (assign_instances, combine_by_size, per_frame_summary, quality_by_size,
+                                       quality_per_frame, segmentation_quality)
 from services.segmenter.segment import SegmentationError, SegmenterParams, label_convex_segments, segment_frame
 
 
@@ -213,6 +214,18 @@ def test_quality_per_frame_scores_each_frame_alone(two_instances):
     # pooled, the same frames give recall 3/4 and precision 3/5
     pooled = segmentation_quality(frames, [gt, gt, np.zeros_like(gt)])
     assert pooled["recall"] == 0.75 and pooled["precision"] == 0.6
+    # chunks of frames (as rws eval scores them) pool to the scores over all frames
+    truths = [gt, gt, np.zeros_like(gt)]
+    whole = quality_by_size(frames, truths)
+    combined = combine_by_size([quality_by_size(frames[:1], truths[:1]), quality_by_size(frames[1:], truths[1:])])
+    for name in whole:
+        assert combined[name] == pytest.approx(whole[name], nan_ok=True)
+    # instance 1 (100 of 1,200 px: large) is found in both frames, instance 2 (50 px: medium) in the first
+    assert (whole["large"]["n_gt"], whole["large"]["n_gt_matched"]) == (2, 2)
+    assert (whole["medium"]["n_gt"], whole["medium"]["n_gt_matched"]) == (2, 1) and whole["small"]["n_gt"] == 0
+    first, rest = quality_per_frame(frames[:1], truths[:1]), quality_per_frame(frames[1:], truths[1:])
+    joined = per_frame_summary(np.r_[first["recall"], rest["recall"]], np.r_[first["precision"], rest["precision"]])
+    assert joined == {k: v for k, v in q.items() if k not in ("recall", "precision")}
 
 
 def test_assign_instances_takes_the_majority_instance(two_instances):
