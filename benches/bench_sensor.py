@@ -25,15 +25,14 @@ import dataclasses
 import json
 import time
 
-import cv2
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from common.recording import iter_recording
 from services.recorder.presets import SENSORS
 from services.recorder.synth import generate, preset_config
 from common.params import add_params, params_from_args
-from services.segmenter.quality import quality_by_size, quality_per_frame, segmentation_quality
+from rws.report import draw_segmentation_failures
+from services.segmenter.quality import WorstFrames, quality_by_size, quality_per_frame, segmentation_quality
 from services.segmenter.segment import SegmenterParams, segment_frame
 
 # The reduced presets: every instance, fewer frames (turntable: one video per instance, 8 frames of the
@@ -41,80 +40,19 @@ from services.segmenter.segment import SegmenterParams, segment_frame
 REDUCED = {"turntable": dict(videos_per_instance=1, frames_per_video=8), "tabletop": dict(frames_per_video=8)}
 
 
-def measure(path: str, params: SegmenterParams, keep_frames: bool = False) -> dict:
-    predictions, truths, ms, colors = [], [], [], []
+def measure(path: str, params: SegmenterParams, worst: WorstFrames | None = None) -> dict:
+    predictions, truths, ms = [], [], []
     for frame, truth in iter_recording(path):
         start = time.perf_counter()
         predictions.append(segment_frame(frame, params))
         ms.append(1000.0 * (time.perf_counter() - start))
         truths.append(truth.instance_mask)
-        if keep_frames:
-            colors.append(frame.color)
+        if worst is not None:
+            worst.add(frame.video_id, frame.index, frame.color, predictions[-1], truth.instance_mask)
     per_frame = quality_per_frame(predictions, truths)
-    result = {"quality": segmentation_quality(predictions, truths), "by_size": quality_by_size(predictions, truths),
-              "per_frame": {k: v for k, v in per_frame.items() if not isinstance(v, np.ndarray)},
-              "ms_median": float(np.median(ms)), "ms_p90": float(np.percentile(ms, 90))}
-    if keep_frames:
-        result["frames"] = (colors, predictions, truths)
-    return result
-
-
-def _masks(segments, shape) -> list[np.ndarray]:
-    out = []
-    for s in segments:
-        full = np.zeros(shape, bool)
-        x0, y0, x1, y1 = s.box
-        full[y0:y1, x0:x1] = s.mask
-        out.append(full)
-    return out
-
-
-def failure_tiles(color: np.ndarray, segments, truth: np.ndarray) -> tuple[np.ndarray, int]:
-    """(ground truth | predictions) picture of one frame, and its error count (missed + unmatched masks)."""
-    ids = [i for i in np.unique(truth) if i > 0]
-    gts, preds = [truth == i for i in ids], _masks(segments, truth.shape)
-    iou = np.array([[np.count_nonzero(g & p) / max(np.count_nonzero(g | p), 1) for p in preds] for g in gts])
-    matched_gt, matched_pred = set(), set()
-    if iou.size:
-        for r, c in zip(*linear_sum_assignment(iou, maximize=True)):
-            if iou[r, c] >= 0.5:
-                matched_gt.add(r)
-                matched_pred.add(c)
-    palette = np.random.default_rng(0).integers(60, 256, (256, 3))  # seeded: the same colours every run
-    tiles = []
-    for masks, outline in ((gts, None), (preds, matched_pred)):
-        tile = (color * 0.4).astype(np.uint8)
-        for k, m in enumerate(masks):
-            tile[m] = (0.5 * tile[m] + 0.5 * palette[k % 256]).astype(np.uint8)
-        if outline is not None:
-            for k, m in enumerate(masks):
-                edge = m & ~cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-                tile[edge] = (0, 255, 0) if k in outline else (255, 0, 0)
-            for r, g in enumerate(gts):
-                if r not in matched_gt:
-                    tile[g & ~cv2.erode(g.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)] = (255, 255, 0)
-        tiles.append(tile)
-    errors = len(gts) - len(matched_gt) + len(preds) - len(matched_pred)
-    return np.hstack([tiles[0], np.full((truth.shape[0], 4, 3), 255, np.uint8), tiles[1]]), errors
-
-
-def failure_picture(results: dict, path: str, per_run: int = 3) -> None:
-    """PNG of the ``per_run`` frames with the most errors of each preset and sensor, one frame a row."""
-    rows = []
-    for name, r in results.items():
-        colors, predictions, truths = r.pop("frames")
-        tiles = [failure_tiles(c, p, t) for c, p, t in zip(colors, predictions, truths)]
-        worst: list[int] = []
-        for i in sorted(range(len(tiles)), key=lambda i: (-tiles[i][1], i)):
-            if len(worst) < per_run and all(abs(i - j) >= 8 for j in worst):  # 8 frames a video: one each
-                worst.append(i)
-        for i in worst:
-            tile = tiles[i][0].copy()
-            cv2.putText(tile, f"{name} #{i}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
-            rows.append(tile)
-    width = max(t.shape[1] for t in rows)
-    rows = [np.pad(t, ((0, 4), (0, width - t.shape[1]), (0, 0))) for t in rows]
-    cv2.imwrite(path, cv2.cvtColor(np.vstack(rows), cv2.COLOR_RGB2BGR))
+    return {"quality": segmentation_quality(predictions, truths), "by_size": quality_by_size(predictions, truths),
+            "per_frame": {k: v for k, v in per_frame.items() if not isinstance(v, np.ndarray)},
+            "ms_median": float(np.median(ms)), "ms_p90": float(np.percentile(ms, 90))}
 
 
 def main() -> None:
@@ -131,7 +69,7 @@ def main() -> None:
 
     params = params_from_args(SegmenterParams, args)
     os.makedirs(args.cache, exist_ok=True)
-    results = {}
+    results, tiles, titles = {}, [], []
     for preset in args.presets:
         for sensor in args.sensors:
             config = preset_config(preset, seed=0, sensor=sensor, **({} if args.full else REDUCED[preset]))
@@ -139,7 +77,11 @@ def main() -> None:
             if not os.path.exists(path):
                 generate(config, path + ".tmp")
                 os.replace(path + ".tmp", path)
-            r = results[f"{preset}/{sensor}"] = measure(path, params, keep_frames=bool(args.picture))
+            worst = WorstFrames(n=3) if args.picture else None   # the 3 worst frames of each preset and sensor
+            r = results[f"{preset}/{sensor}"] = measure(path, params, worst)
+            for caption, tile in worst.frames() if worst else []:
+                tiles.append(tile)
+                titles.append(f"{preset}/{sensor} {caption['video']} #{caption['frame']}")
             q = r["quality"]
             print(f"{preset:9s} {sensor:9s} frames {q['n_frames']:4d}  recall {q['recall']:.3f}  precision "
                   f"{q['precision']:.3f}  mean IoU {q['mean_iou']:.3f}  over {q['over_segmentation_rate']:.3f}  "
@@ -154,7 +96,7 @@ def main() -> None:
                 print(f"{'':20s}{name:6s} gt {b['n_gt']:5d} recall {b['recall']:.3f}  pred {b['n_pred']:5d} "
                       f"precision {b['precision']:.3f}  mean IoU {b['mean_iou']:.3f}", flush=True)
     if args.picture:
-        failure_picture(results, args.picture)
+        draw_segmentation_failures(tiles, titles, args.picture)
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"params": dataclasses.asdict(params), "results": results}, f, indent=1)

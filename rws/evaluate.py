@@ -32,8 +32,8 @@ from services.grapher.labels import category_labels, label_masks
 from services.grapher.partition import estimate_categories
 from services.grapher.sampling import (mask_triplets, partial_tracks, random_walk_triplets, tracking_triplets,
                                        transitive_triplets, without_partial_tracks)
-from services.segmenter.quality import (assign_instances, combine_by_size, combine_quality, per_frame_summary,
-                                       quality_by_size, quality_per_frame, segmentation_quality)
+from services.segmenter.quality import (WorstFrames, assign_instances, combine_by_size, combine_quality,
+                                        per_frame_summary, quality_by_size, quality_per_frame, segmentation_quality)
 from services.segmenter.segment import SegmenterParams, segment_frame
 from services.tracker.tracking import MIN_TRACK_LENGTH, VideoTracks
 from services.trainer.baselines import dec_labels, deepcluster_labels
@@ -50,7 +50,7 @@ DEFAULT_METHOD = "rws-sequence-spectral"
 MATCHING_METHODS = ("mean-feature-distance", "top-ten-nearest-viewpoints", "cut-sequence-matching",
                     "viewpoint-matching")
 THUMBNAIL = 48
-CACHE_VERSION = 1
+CACHE_VERSION = 2   # 2: the segmentation's failure tiles are kept with the masks
 
 
 @dataclass
@@ -73,6 +73,9 @@ class MaskSet:
     video_ids: list[str]
     skipped: dict[str, int] = field(default_factory=dict)
     segmentation: dict | None = None
+    # automatic segmentation: the worst frames drawn (services.segmenter.quality.failure_tile), in the order of
+    # segmentation["failures"], which says which frames they are
+    failure_tiles: list[np.ndarray] = field(default_factory=list)
 
     @property
     def video_of_sequence(self) -> np.ndarray:
@@ -94,15 +97,17 @@ class MaskSet:
                  video_index=self.video_index, frame_index=self.frame_index, category=self.category,
                  instance=self.instance, thumbnails=self.thumbnails,
                  meta=json.dumps({"sequence_ids": self.sequence_ids, "video_ids": self.video_ids,
-                                  "skipped": self.skipped, "segmentation": self.segmentation}))
+                                  "skipped": self.skipped, "segmentation": self.segmentation}),
+                 **{f"failure_tile_{i}": tile for i, tile in enumerate(self.failure_tiles)})
 
     @classmethod
     def load(cls, path: str) -> "MaskSet":
         with np.load(path) as z:
             meta = json.loads(str(z["meta"]))
+            tiles = [z[f"failure_tile_{i}"] for i in range(sum(k.startswith("failure_tile_") for k in z.files))]
             return cls(z["features"], z["sequence_index"], z["video_index"], z["frame_index"], z["category"],
                        z["instance"], z["thumbnails"], meta["sequence_ids"], meta["video_ids"],
-                       meta["skipped"], meta["segmentation"])
+                       meta["skipped"], meta["segmentation"], tiles)
 
 
 @dataclass
@@ -174,6 +179,7 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     size_parts: list[dict] = []
     frame_recall: list[np.ndarray] = []
     frame_precision: list[np.ndarray] = []
+    worst_frames = WorstFrames(n=3)
 
     # an extractor that can submit (rws.distributed) runs its batches elsewhere while this loop goes on;
     # the futures are read back in order at the end
@@ -247,6 +253,7 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
             if gt is not None:
                 quality_segments.append(segments)
                 quality_masks.append(gt.instance_mask)
+                worst_frames.add(frame.video_id, frame.index, frame.color, segments, gt.instance_mask)
                 if len(quality_segments) >= 200:
                     flush_quality()
         payloads = []
@@ -278,11 +285,14 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     if submit is not None:
         features = [future.result() for future in features]
     quality = combine_quality(quality_parts)
-    if quality is not None:   # pooled, then per object size and the spread over the frames
+    worst = worst_frames.frames()
+    if quality is not None:   # pooled, then per object size, the spread over the frames and the worst frames
         quality["by_size"] = combine_by_size(size_parts)
         quality["per_frame"] = per_frame_summary(np.concatenate(frame_recall), np.concatenate(frame_precision))
+        quality["failures"] = [caption for caption, _ in worst]
     return MaskSet(np.concatenate(features).astype(np.float32), table[:, 0], table[:, 1], table[:, 2],
-                   table[:, 3], table[:, 4], np.stack(thumbnails), sequence_ids, video_ids, dict(skipped), quality)
+                   table[:, 3], table[:, 4], np.stack(thumbnails), sequence_ids, video_ids, dict(skipped), quality,
+                   [tile for _, tile in worst])
 
 
 def _trained_embedding(masks: MaskSet, triplets: Triplets, params: TrainParams, seed: int) -> np.ndarray:

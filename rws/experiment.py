@@ -13,7 +13,7 @@ import numpy as np
 from rws.evaluate import (DEFAULT_METHOD, MaskSet, MethodParams, NoMasksError, cached_masks, collect_masks, feature_cache_key,
                              matching_scores, run_methods)
 from common.recording import ReadStats, iter_recording, read_info
-from rws.report import draw_accuracy_bars, draw_clusters, draw_graph, markdown_report
+from rws.report import draw_accuracy_bars, draw_clusters, draw_graph, draw_segmentation_failures, markdown_report
 from common.types import Frame, GroundTruth
 from services.featurizer.featurize import FeaturizerParams, extractor_from_params
 from services.recorder.datasets import open_dataset
@@ -181,6 +181,10 @@ def _evaluate(source: Source, options: EvalOptions, extractor, featurized_on: st
                 draw_graph(graph, masks.sequence_category(), paths[0], category_names=source.category_names)
             shown = DEFAULT_METHOD if DEFAULT_METHOD in first_labels else next(iter(first_labels))
             draw_clusters(masks, first_labels[shown], paths[-1], method=shown, category_names=source.category_names)
+            if masks.failure_tiles:
+                paths.append(os.path.join(report_dir, f"segmentation-failures-{segmentation}.png"))
+                draw_segmentation_failures(masks.failure_tiles, [f"{c['video']} #{c['frame']}" for c in
+                                                                 masks.segmentation["failures"]], paths[-1])
             pictures[segmentation] = paths
     if not results["modes"]:
         why = "; ".join(f"{mode}: {reason}" for mode, reason in results.get("modes_skipped", {}).items())

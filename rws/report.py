@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 
+import cv2
 import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
@@ -12,6 +13,7 @@ from scipy.optimize import linear_sum_assignment  # noqa: E402
 
 from rws.evaluate import DEFAULT_METHOD, MATCHING_METHODS, METHODS, MaskSet  # noqa: E402
 from services.grapher.builder import SequenceGraph  # noqa: E402
+from services.segmenter.quality import MATCHED, MISSED, UNMATCHED  # noqa: E402
 
 METHOD_TITLES = {
     "kmeans": "Features + k-means",
@@ -48,7 +50,7 @@ def format_counts(counts: dict) -> str:
 def segmentation_lines(quality: dict) -> list[str]:
     """The segmentation scores of one mode as text lines: pooled over the frames, then (where the masks were
     collected with them) per object size and the spread over the frames."""
-    pooled = {k: v for k, v in quality.items() if not isinstance(v, dict)}
+    pooled = {k: v for k, v in quality.items() if not isinstance(v, (dict, list))}
     lines = ["segmentation vs ground truth: " + ", ".join(
         f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}" for k, v in pooled.items())]
     if quality.get("by_size"):
@@ -61,6 +63,10 @@ def segmentation_lines(quality: dict) -> list[str]:
                      f"precision median {f['precision_median']:.3f} ({f['precision_p10']:.3f}); every object "
                      f"found in {100 * f['all_found']:.0f}% of frames, every mask matched in "
                      f"{100 * f['all_matched']:.0f}%")
+    if quality.get("failures"):
+        lines.append("frames with the most errors (drawn in segmentation-failures-*.png): " + "; ".join(
+            f"{c['video']} #{c['frame']}: {c['missed']} objects missed, {c['unmatched']} masks unmatched"
+            for c in quality["failures"]))
     return lines
 
 
@@ -242,3 +248,25 @@ def draw_accuracy_bars(results: dict, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def draw_segmentation_failures(tiles: list[np.ndarray], titles: list[str], path: str) -> None:
+    """A PNG of failure tiles (services.segmenter.quality.failure_tile), one frame a row, each titled, above a
+    line that says what the outline colours mean."""
+    if len(tiles) != len(titles):
+        raise ValueError(f"{len(tiles)} tiles but {len(titles)} titles")
+    if not tiles:
+        raise ValueError("no failure tile to draw")
+    width = max(t.shape[1] for t in tiles)
+    rows = []
+    for tile, title in zip(tiles, titles):
+        tile = tile.copy()
+        cv2.putText(tile, title, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1)
+        rows.append(np.pad(tile, ((0, 4), (0, width - tile.shape[1]), (0, 0))))
+    legend = np.zeros((20, width, 3), np.uint8)
+    x = 4
+    for text, colour in (("left: ground truth   right: predicted masks;", (255, 255, 255)),
+                         ("matched", MATCHED), ("unmatched", UNMATCHED), ("object missed", MISSED)):
+        cv2.putText(legend, text, (x, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, colour, 1)
+        x += cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)[0][0] + 10
+    cv2.imwrite(path, cv2.cvtColor(np.vstack(rows + [legend]), cv2.COLOR_RGB2BGR))

@@ -6,6 +6,7 @@ Ground-truth masks hold 0 for background and an instance id >= 1 elsewhere
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -44,6 +45,16 @@ def _frame_overlaps(segments: list[Segment], gt_mask: np.ndarray) -> tuple[np.nd
         inter[:, k] = _instance_overlap(segment, gt_mask)[ids]
     pred_area = np.array([s.area for s in segments], dtype=np.int64)
     return inter, gt_area, pred_area
+
+
+def _matched_pairs(inter: np.ndarray, gt_area: np.ndarray, pred_area: np.ndarray,
+                   iou_match: float) -> list[tuple[int, int, float]]:
+    """(gt row, pred column, IoU) of the one-to-one pairs (Hungarian, maximising total IoU) with IoU >= iou_match."""
+    if inter.size == 0:
+        return []
+    iou = inter / (gt_area[:, None] + pred_area[None, :] - inter)
+    rows, cols = linear_sum_assignment(iou, maximize=True)
+    return [(int(r), int(c), float(iou[r, c])) for r, c in zip(rows, cols) if iou[r, c] >= iou_match]
 
 
 def _rate(count: int, total: int) -> float:
@@ -89,9 +100,7 @@ def segmentation_quality(segments_per_frame: list[list[Segment]], gt_masks: list
         n_background += int(np.count_nonzero(inter.sum(axis=0) * 2 <= pred_area))
         if inter.size == 0:
             continue
-        iou = inter / (gt_area[:, None] + pred_area[None, :] - inter)
-        rows, cols = linear_sum_assignment(iou, maximize=True)
-        matched_iou += [float(v) for v in iou[rows, cols] if v >= iou_match]
+        matched_iou += [v for _, _, v in _matched_pairs(inter, gt_area, pred_area, iou_match)]
         covers = inter >= cover_fraction * gt_area[:, None]  # (gt, pred): pred covers a substantial part of gt
         n_over += int(np.count_nonzero(covers.sum(axis=1) >= 2))
         n_under += int(np.count_nonzero(covers.sum(axis=0) >= 2))
@@ -201,14 +210,10 @@ def quality_by_size(segments_per_frame: list[list[Segment]], gt_masks: list[np.n
             out[b]["n_gt"] += 1
         for b in pred_bin:
             out[b]["n_pred"] += 1
-        if inter.size == 0:
-            continue
-        iou = inter / (gt_area[:, None] + pred_area[None, :] - inter)
-        for r, c in zip(*linear_sum_assignment(iou, maximize=True)):
-            if iou[r, c] >= iou_match:
-                out[gt_bin[r]]["gt_matched"] += 1
-                out[gt_bin[r]]["iou"].append(float(iou[r, c]))
-                out[pred_bin[c]]["pred_matched"] += 1
+        for r, c, v in _matched_pairs(inter, gt_area, pred_area, iou_match):
+            out[gt_bin[r]]["gt_matched"] += 1
+            out[gt_bin[r]]["iou"].append(v)
+            out[pred_bin[c]]["pred_matched"] += 1
     return {name: {"n_gt": v["n_gt"], "n_pred": v["n_pred"], "n_gt_matched": v["gt_matched"],
                    "n_pred_matched": v["pred_matched"], "recall": _rate(v["gt_matched"], v["n_gt"]),
                    "precision": _rate(v["pred_matched"], v["n_pred"]),
@@ -230,3 +235,91 @@ def combine_by_size(parts: list[dict]) -> dict | None:
                      "precision": _rate(counts["n_pred_matched"], counts["n_pred"]),
                      "mean_iou": iou_sum / counts["n_gt_matched"] if counts["n_gt_matched"] else float("nan")}
     return out
+
+
+#: Outline colours of :func:`failure_tile` (RGB): a matched prediction, an unmatched one, a missed object.
+MATCHED, UNMATCHED, MISSED = (0, 255, 0), (255, 0, 0), (255, 255, 0)
+
+
+def frame_errors(segments: list[Segment], gt_mask: np.ndarray, iou_match: float = 0.5) -> tuple[int, int]:
+    """(missed objects, unmatched predictions) of one frame, with the pairing of :func:`segmentation_quality`."""
+    inter, gt_area, pred_area = _frame_overlaps(segments, gt_mask)
+    n_matched = len(_matched_pairs(inter, gt_area, pred_area, iou_match))
+    return len(gt_area) - n_matched, len(pred_area) - n_matched
+
+
+def failure_tile(color: np.ndarray, segments: list[Segment], gt_mask: np.ndarray,
+                 iou_match: float = 0.5) -> np.ndarray:
+    """A picture of one frame's segmentation against its ground truth: (H, 2W + 4, 3) uint8 RGB.
+
+    Left, the ground-truth instances filled over the darkened frame; right, the predicted masks filled, each
+    outlined in MATCHED or UNMATCHED colour, and every ground-truth object no prediction matched outlined in
+    MISSED colour. Fill colours are seeded, so the same frame gives the same picture.
+    """
+    ids = np.unique(gt_mask)
+    truths = [gt_mask == i for i in ids[ids > 0]]
+    predictions = []
+    for s in segments:
+        full = np.zeros(gt_mask.shape, bool)
+        x0, y0, x1, y1 = s.box
+        full[y0:y1, x0:x1] = s.mask
+        predictions.append(full)
+    inter, gt_area, pred_area = _frame_overlaps(segments, gt_mask)
+    pairs = _matched_pairs(inter, gt_area, pred_area, iou_match)
+    matched_gt, matched_pred = {r for r, _, _ in pairs}, {c for _, c, _ in pairs}
+    palette = np.random.default_rng(0).integers(60, 256, (256, 3))
+
+    def filled(masks: list[np.ndarray]) -> np.ndarray:
+        tile = (np.asarray(color, np.float64) * 0.4).astype(np.uint8)
+        for k, m in enumerate(masks):
+            tile[m] = (0.5 * tile[m] + 0.5 * palette[k % 256]).astype(np.uint8)
+        return tile
+
+    def outline(m: np.ndarray) -> np.ndarray:
+        return m & ~cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+
+    left, right = filled(truths), filled(predictions)
+    for k, m in enumerate(predictions):
+        right[outline(m)] = MATCHED if k in matched_pred else UNMATCHED
+    for r, m in enumerate(truths):
+        if r not in matched_gt:
+            right[outline(m)] = MISSED
+    return np.hstack([left, np.full((gt_mask.shape[0], 4, 3), 255, np.uint8), right])
+
+
+class WorstFrames:
+    """The ``n`` frames with the most segmentation errors (missed objects + unmatched predictions), at most one
+    per video (the worst frames of a video are its neighbours and show the same failure), as failure tiles.
+
+    Frames without an error are never kept; of equal counts the earlier frame stays. Only a frame that enters
+    the list is drawn.
+    """
+
+    def __init__(self, n: int = 3, iou_match: float = 0.5):
+        self.n, self.iou_match = n, iou_match
+        self._kept: dict[str, tuple[int, dict, np.ndarray]] = {}   # video id -> (arrival, caption, tile)
+        self._arrivals = 0
+
+    def add(self, video_id: str, frame_index: int, color: np.ndarray, segments: list[Segment],
+            gt_mask: np.ndarray) -> None:
+        self._arrivals += 1
+        missed, unmatched = frame_errors(segments, gt_mask, self.iou_match)
+        errors = missed + unmatched
+        if errors == 0 or self.n <= 0:
+            return
+        if video_id in self._kept:
+            if errors <= self._kept[video_id][1]["errors"]:
+                return
+        elif len(self._kept) >= self.n:
+            weakest = min(self._kept, key=lambda v: (self._kept[v][1]["errors"], -self._kept[v][0]))
+            if errors <= self._kept[weakest][1]["errors"]:
+                return
+            del self._kept[weakest]
+        caption = {"video": video_id, "frame": int(frame_index), "errors": errors, "missed": missed,
+                   "unmatched": unmatched}
+        self._kept[video_id] = (self._arrivals, caption, failure_tile(color, segments, gt_mask, self.iou_match))
+
+    def frames(self) -> list[tuple[dict, np.ndarray]]:
+        """(caption {video, frame, errors, missed, unmatched}, tile) of each kept frame, the most errors first."""
+        kept = sorted(self._kept.values(), key=lambda item: (-item[1]["errors"], item[0]))
+        return [(caption, tile) for _, caption, tile in kept]

@@ -1,6 +1,7 @@
 """The offline evaluation end to end: collecting masks from recordings and data-set layouts, the rws eval CLI."""
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -65,10 +66,21 @@ def test_eval_cli_writes_json_report_and_uses_the_cache(tiny_recording, tmp_path
         assert r["features_from_cache"] is False
         assert "masks_and_features_s" in r["timings"]
     assert results["modes"]["auto"]["segmentation"]["n_frames"] == 60
-    for name in ("report.md", "accuracy.png", "graph-given.png", "clusters-auto.png"):
+    failures = results["modes"]["auto"]["segmentation"]["failures"]
+    assert 1 <= len(failures) <= 3 and len({f["video"] for f in failures}) == len(failures)
+    assert [f["errors"] for f in failures] == sorted((f["errors"] for f in failures), reverse=True)
+    for name in ("report.md", "accuracy.png", "graph-given.png", "clusters-auto.png", "segmentation-failures-auto.png"):
         assert (tmp_path / "report" / name).stat().st_size > 0
+    report = (tmp_path / "report" / "report.md").read_text()
+    assert "segmentation-failures-auto.png" in report and f"{failures[0]['video']} #{failures[0]['frame']}" in report
+    # one tile a failure, 160 x 120 frames side by side, a title line each and the legend below
+    picture = cv2.imread(str(tmp_path / "report" / "segmentation-failures-auto.png"))
+    assert picture.shape == (len(failures) * (120 + 4) + 20, 2 * 160 + 4, 3)
     assert main(["eval", *args]) == 0
-    assert json.loads(out.read_text())["modes"]["given"]["features_from_cache"] is True
+    cached = json.loads(out.read_text())
+    assert cached["modes"]["given"]["features_from_cache"] is True
+    assert cached["modes"]["auto"]["segmentation"]["failures"] == failures     # kept with the cached masks
+    assert cv2.imread(str(tmp_path / "report" / "segmentation-failures-auto.png")).shape == picture.shape
 
 
 def test_eval_cli_on_bad_input_says_what_is_wrong(tmp_path, capsys):

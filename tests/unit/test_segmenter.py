@@ -14,7 +14,8 @@ import pytest
 
 from common.types import Segment
 from rws.testing import scenes
-from services.segmenter.quality import (assign_instances, combine_by_size, per_frame_summary, quality_by_size,
+from services.segmenter.quality import (MATCHED, MISSED, UNMATCHED, WorstFrames, assign_instances, combine_by_size,
+                                       failure_tile, frame_errors, per_frame_summary, quality_by_size,
                                        quality_per_frame, segmentation_quality)
 from services.segmenter.segment import SegmentationError, SegmenterParams, label_convex_segments, segment_frame
 
@@ -226,6 +227,43 @@ def test_quality_per_frame_scores_each_frame_alone(two_instances):
     first, rest = quality_per_frame(frames[:1], truths[:1]), quality_per_frame(frames[1:], truths[1:])
     joined = per_frame_summary(np.r_[first["recall"], rest["recall"]], np.r_[first["precision"], rest["precision"]])
     assert joined == {k: v for k, v in q.items() if k not in ("recall", "precision")}
+
+
+def test_failure_tile_outlines_matched_unmatched_and_missed_masks(two_instances):
+    gt = two_instances
+    on_background = np.zeros_like(gt, dtype=bool)
+    on_background[0:4, 30:40] = True
+    segments = masks_to_segments(gt == 1, on_background)   # instance 1 found, instance 2 missed, one false mask
+    assert frame_errors(segments, gt) == (1, 1)
+    color = np.full(gt.shape + (3,), 200, np.uint8)
+    tile = failure_tile(color, segments, gt)
+    assert tile.shape == (30, 2 * 40 + 4, 3) and tile.dtype == np.uint8
+    right = tile[:, 44:]
+    assert tuple(right[5, 5]) == MATCHED and tuple(right[10, 10]) != MATCHED     # instance 1's outline, not inside
+    assert tuple(right[0, 30]) == UNMATCHED and tuple(right[20, 20]) == MISSED
+    assert tuple(tile[0, 30]) == (80, 80, 80)                  # left: no truth there, the frame darkened to 0.4
+    assert tuple(tile[10, 10]) != (80, 80, 80)                 # instance 1 filled
+    assert np.array_equal(failure_tile(color, segments, gt), tile)   # seeded colours
+
+
+def test_worst_frames_keeps_the_most_errors_one_frame_per_video(two_instances):
+    gt = two_instances
+    color = np.zeros(gt.shape + (3,), np.uint8)
+    on_background = np.zeros_like(gt, dtype=bool)
+    on_background[0:4, 30:40] = True
+    perfect, one_error, two_errors = (masks_to_segments(gt == 1, gt == 2), masks_to_segments(gt == 1),
+                                      masks_to_segments(gt == 1, on_background))
+    worst = WorstFrames(n=2)
+    for video, frame, segments in [("a", 0, perfect), ("a", 1, one_error), ("a", 2, two_errors),
+                                   ("b", 0, one_error), ("c", 0, one_error), ("d", 0, two_errors)]:
+        worst.add(video, frame, color, segments, gt)
+    captions = [c for c, _ in worst.frames()]
+    # a's worst frame (2) and d's (two errors each; a came first); b and c, one error each, are left out
+    assert [(c["video"], c["frame"], c["errors"]) for c in captions] == [("a", 2, 2), ("d", 0, 2)]
+    assert (captions[0]["missed"], captions[0]["unmatched"]) == (1, 1)
+    none = WorstFrames(n=3)
+    none.add("a", 0, color, perfect, gt)
+    assert none.frames() == []                                 # a frame without errors is never kept
 
 
 def test_assign_instances_takes_the_majority_instance(two_instances):
