@@ -41,7 +41,12 @@ five steps, each a small function in :mod:`.cleanup`, :mod:`.geometry` or
    segments under ``min_segment_pixels``.  Removed background that the
    segments enclose (a plate's floor, within the table's band) is left to the
    watershed, and the parts around one such floor merge
-   (``free_enclosed_background``, ``merge_enclosing``).  Segments cut by the
+   (``free_enclosed_background``, ``merge_enclosing``), except a part standing
+   well in front of the floor (an object before the plate:
+   ``enclosing_max_front_m``). A part still under ``min_segment_pixels``
+   after the merges joins the neighbour it shares the most depth-continuous
+   line with (a thin object's tip: ``merge_small_parts``) before the rest are
+   dropped.  Segments cut by the
    image's top edge that lie beyond most of the removed planes are dropped as
    the far end of the scene (``drop_far_top_segments``).
 
@@ -59,7 +64,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from common.params import param
+from common.params import param, positive_int
 from common.types import Frame, Segment
 from services.segmenter.cleanup import fill_small_holes, remove_flying_pixels
 from services.segmenter.geometry import (back_project, convex_components, depth_metres, pixel_adjacency,
@@ -121,6 +126,10 @@ class SegmenterParams:
                                                        "floor of a plate (segmenter.watershed).")
     merge_enclosing: bool = param(True, help="Segments that flooded the same enclosed background merge "
                                             "(the pieces of a plate's rim; needs free_enclosed_background).")
+    enclosing_max_front_m: float = param(0.12, help="merge_enclosing: a segment does not join an enclosed floor it "
+                                                    "stands more than this far in front of (metres, the median step "
+                                                    "where they meet; a plate's rim is 1-2 cm above its floor, a "
+                                                    "box in front of the plate decimetres); 0: no depth test")
     min_enclosed_pixels: int = param(100, help="free_enclosed_background: only enclosed background of at "
                                                "least this many pixels (a plate's floor, not the table seen "
                                                "through a handle or between two objects).")
@@ -147,6 +156,13 @@ class SegmenterParams:
                                                     "and it lies behind it across their line: a mug's or bowl's "
                                                     "inside behind its near rim; 0 = off.")
     min_segment_pixels: int = param(150, help="Segments with fewer pixels (count) are dropped as noise.")
+    merge_small_parts: bool = param(True, help="A merged part under min_segment_pixels first joins the neighbour it "
+                                               "shares the longest depth-continuous line with (a thin object's tip "
+                                               "cut off by the convexity test), whatever their colours")
+    merge_small_min_line_px: int = param(3, type=positive_int,  # 3 against 2 and 5: README, "Small parts"
+                                         help="merge_small_parts: the fewest depth-continuous crossings of the "
+                                              "line a small part joins its neighbour across (a tip is a few "
+                                              "pixels wide where it was cut)")
     fill_depth_holes: bool = param(True, help="Before plane removal, fill holes of missing depth of at most "
                                               "max_fill_pixels, and sparse readings (see "
                                               "fill_max_core_fraction), from the neighbour of nearest colour, "
@@ -253,7 +269,9 @@ def segment_frame(frame: Frame, params: SegmenterParams = SegmenterParams()) -> 
     merged = merge_similar(regions, frame.color, depth_m, params.merge_color_distance,
                            params.merge_lightness_weight, params.depth_step_m,
                            params.merge_min_boundary_px, enclosed if params.merge_enclosing else None,
-                           params.merge_rim_ratio, params.merge_rim_continuity, params.merge_nested_fraction)
+                           params.merge_rim_ratio, params.merge_rim_continuity, params.merge_nested_fraction,
+                           params.min_segment_pixels if params.merge_small_parts else 0,
+                           params.enclosing_max_front_m, params.merge_small_min_line_px)
 
     far = support_depth if params.drop_far_top_segments else np.inf
     segments = []

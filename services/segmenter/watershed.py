@@ -102,7 +102,21 @@ def crossings(regions: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, ...
     return tuple(np.concatenate(column) for column in zip(*parts))
 
 
-def nested_parts(parts: np.ndarray, depth_m: np.ndarray, min_line_px: int, min_inside: float) -> np.ndarray:
+Crossings = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def merged_crossings(cross: Crossings, component: np.ndarray) -> Crossings:
+    """:func:`crossings` of the parts that merging ``component`` (region label -> part index) makes, from those
+    of the regions: the same line pixels relabelled, less those between two regions of one part. Equal to
+    calling :func:`crossings` on the merged image, without scanning it again."""
+    a, b, step, centre = cross
+    pa, pb = component[a] + 2, component[b] + 2
+    apart = pa != pb
+    return pa[apart], pb[apart], step[apart], centre[apart]
+
+
+def nested_parts(parts: np.ndarray, depth_m: np.ndarray, min_line_px: int, min_inside: float,
+                 cross: Crossings | None = None) -> np.ndarray:
     """Pairs of adjacent parts where one is seen inside the other's outline and behind it.
 
     parts: (H, W) int32 as from ``cv2.watershed`` (-1 line, 1 background, >= 2 parts); depth_m: (H, W)
@@ -113,9 +127,10 @@ def nested_parts(parts: np.ndarray, depth_m: np.ndarray, min_line_px: int, min_i
     ``min_inside`` of i's pixels lie in o's convex hull, and the median depth step across the line from o
     to i is positive (i is farther; crossings without depth do not count).
 
-    Returns (P, 2) int64 (outer, inner) part labels.
+    ``cross``: the parts' crossings if known (:func:`merged_crossings`). Returns (P, 2) int64 (outer, inner)
+    part labels.
     """
-    a, b, step, _ = crossings(parts, depth_m)
+    a, b, step, _ = crossings(parts, depth_m) if cross is None else cross
     low, high = np.minimum(a, b), np.maximum(a, b)
     n = int(parts.max()) + 1
     pair, inverse, length = np.unique(low.astype(np.int64) * n + high, return_inverse=True, return_counts=True)
@@ -140,10 +155,66 @@ def nested_parts(parts: np.ndarray, depth_m: np.ndarray, min_line_px: int, min_i
     return np.array(found, dtype=np.int64).reshape(-1, 2)
 
 
+def small_parts(parts: np.ndarray, depth_m: np.ndarray, max_pixels: int, min_line_px: int,
+                max_depth_step_m: float, cross: Crossings | None = None) -> np.ndarray:
+    """(P, 2) int64 (small part, neighbour) pairs: each part under ``max_pixels`` pixels with the neighbour it
+    shares the most depth-continuous line crossings with (at least ``min_line_px``, and at least half of
+    their line continuous); parts without such a neighbour are left out. ``cross`` as in :func:`nested_parts`."""
+    a, b, step, _ = crossings(parts, depth_m) if cross is None else cross
+    n = int(parts.max()) + 1
+    size = np.bincount(np.clip(parts, 0, None).ravel(), minlength=n)
+    low, high = np.minimum(a, b), np.maximum(a, b)
+    pair, inverse = np.unique(low.astype(np.int64) * n + high, return_inverse=True)
+    length = np.bincount(inverse, minlength=len(pair))
+    continuous = np.bincount(inverse, weights=(np.abs(step) <= max_depth_step_m) * 1.0, minlength=len(pair))
+    ok = (continuous >= min_line_px) & (continuous >= 0.5 * length)
+    pa, pb = np.divmod(pair[ok], n)
+    score = continuous[ok]
+    small = np.r_[pa, pb], np.r_[pb, pa], np.r_[score, score]
+    keep = size[small[0]] < max_pixels
+    part, neighbour, score = small[0][keep], small[1][keep], small[2][keep]
+    order = np.lexsort((neighbour, -score, part))       # per part, the best neighbour first
+    part, neighbour = part[order], neighbour[order]
+    first = np.r_[True, part[1:] != part[:-1]] if len(part) else np.zeros(0, bool)
+    return np.column_stack([part[first], neighbour[first]]).astype(np.int64).reshape(-1, 2)
+
+
+def floor_front_step(regions: np.ndarray, enclosed: np.ndarray, depth_m: np.ndarray, floor_region: np.ndarray,
+                     n: int) -> np.ndarray:
+    """Per (enclosed floor, region) key of ``floor_region`` (floor * n + region): the median, over the floor
+    pixels the region flooded next to its own pixels, of the nearest own depth in the 3x3 window minus the
+    floor pixel's depth (negative: the region stands in front of the floor there); NaN where none has depth.
+    A plate's rim sits a centimetre or two above its floor; an object in front of the plate, decimetres."""
+    h, w = regions.shape
+    own = (regions >= 2) & (enclosed == 0) & (depth_m > 0)
+    floor_px = (enclosed > 0) & (regions >= 2) & (depth_m > 0)
+    ys, xs = np.nonzero(floor_px)
+    nearest = np.full(len(ys), np.inf, np.float32)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            ny, nx = np.clip(ys + dy, 0, h - 1), np.clip(xs + dx, 0, w - 1)
+            same = own[ny, nx] & (regions[ny, nx] == regions[ys, xs])
+            nearest = np.where(same, np.minimum(nearest, depth_m[ny, nx]), nearest)
+    edge = np.isfinite(nearest)
+    key = enclosed[ys, xs][edge].astype(np.int64) * n + regions[ys, xs][edge]
+    step = nearest[edge] - depth_m[ys, xs][edge]
+    out = np.full(len(floor_region), np.nan)
+    order = np.argsort(key, kind="stable")
+    key, step = key[order], step[order]
+    starts = np.searchsorted(key, floor_region, "left")
+    stops = np.searchsorted(key, floor_region, "right")
+    for i, (a, b) in enumerate(zip(starts, stops)):
+        if b > a:
+            out[i] = np.median(step[a:b])
+    return out
+
+
 def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarray,
                   color_distance: float, lightness_weight: float, max_depth_step_m: float,
                   min_boundary_px: int, enclosed: np.ndarray | None = None, rim_ratio: float = 0.0,
-                  rim_continuity: float = 0.9, nested_fraction: float = 0.0) -> np.ndarray:
+                  rim_continuity: float = 0.9, nested_fraction: float = 0.0,
+                  small_part_pixels: int = 0, enclosing_max_front_m: float = 0.0,
+                  small_part_min_line_px: int = 3) -> np.ndarray:
     """Merge watershed regions that are one object cut by the convexity test.
 
     Regions a, b merge when their shared watershed line has at least
@@ -164,6 +235,13 @@ def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarra
     With ``nested_fraction`` > 0, the parts merged so far then join a neighbour
     they are nested in (:func:`nested_parts` with that ``min_inside``): a mug's
     inside behind its near rim, whose line shows a depth step.
+    With ``enclosing_max_front_m`` > 0, a region does not join an enclosed floor
+    it stands more than that in front of (:func:`floor_front_step`): a box before
+    a plate floods a little of the plate's floor too.
+    With ``small_part_pixels`` > 0, each merged part still smaller than that
+    finally joins its neighbour by :func:`small_parts` with at least
+    ``small_part_min_line_px`` continuous crossings (a thin object's tip cut off
+    by the convexity test, of another colour, would be dropped as noise).
     Line pixels between merged regions join them, and line pixels with a
     single segment around join that segment.
 
@@ -195,7 +273,10 @@ def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarra
         inside = (enclosed > 0) & (regions >= 2)
         floor_region, flooded = np.unique(enclosed[inside].astype(np.int64) * n + regions[inside],
                                           return_counts=True)
-        floor, region = np.divmod(floor_region[flooded >= min_boundary_px], n)
+        linked = flooded >= min_boundary_px
+        if enclosing_max_front_m > 0:
+            linked &= floor_front_step(regions, enclosed, depth_m, floor_region, n) >= -enclosing_max_front_m
+        floor, region = np.divmod(floor_region[linked], n)
         first = np.r_[True, floor[1:] != floor[:-1]][:len(floor)]
         pa, pb = np.r_[pa, region[first][np.cumsum(first) - 1]], np.r_[pb, region]
     graph = coo_matrix((np.ones(len(pa)), (pa, pb)), shape=(n, n))
@@ -203,9 +284,18 @@ def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarra
     if nested_fraction > 0:
         # The same test on the parts merged so far, each a component labelled 2.. in the watershed's convention.
         parts = np.where(regions >= 2, component[flat].reshape(regions.shape) + 2, regions).astype(np.int32)
-        nested = nested_parts(parts, depth_m, min_boundary_px, nested_fraction) - 2
+        nested = nested_parts(parts, depth_m, min_boundary_px, nested_fraction,
+                              merged_crossings((a, b, step, centre), component)) - 2
         if len(nested):
             graph = coo_matrix((np.ones(len(nested)), (nested[:, 0], nested[:, 1])), shape=(n, n))
+            _, joined = connected_components(graph, directed=False)
+            component = joined[component]
+    if small_part_pixels > 0:
+        parts = np.where(regions >= 2, component[flat].reshape(regions.shape) + 2, regions).astype(np.int32)
+        small = small_parts(parts, depth_m, small_part_pixels, small_part_min_line_px, max_depth_step_m,
+                            merged_crossings((a, b, step, centre), component)) - 2
+        if len(small):
+            graph = coo_matrix((np.ones(len(small)), (small[:, 0], small[:, 1])), shape=(n, n))
             _, joined = connected_components(graph, directed=False)
             component = joined[component]
     # Renumber components of segment labels (>= 2) as 1..K in label order; the rest is 0.

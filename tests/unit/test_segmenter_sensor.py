@@ -4,12 +4,14 @@ cut by the image's top edge dropped (services.segmenter.geometry, .watershed, .s
 import dataclasses
 
 import numpy as np
+import pytest
 
 from rws.testing import scenes
 from services.segmenter.geometry import remove_planes
 from services.segmenter.quality import assign_instances
 from services.segmenter.segment import SegmenterParams, segment_frame
-from services.segmenter.watershed import BACKGROUND, enclosed_background, merge_similar, watershed_markers
+from services.segmenter.watershed import (BACKGROUND, enclosed_background, floor_front_step, merge_similar, small_parts,
+                                         watershed_markers)
 
 
 def floor_and_box(scatter_m: float) -> np.ndarray:
@@ -59,9 +61,9 @@ def test_background_enclosed_by_segments_is_left_to_the_watershed():
     assert np.all(freed[:5] == BACKGROUND) and np.all(freed[labels > 0] == 2)
 
 
-def test_parts_that_flood_one_enclosed_floor_merge_whatever_their_colours():
-    # A watershed result: a plate's rim in two halves (regions 2 and 3, red and blue) that flooded its
-    # floor, on the table (region 1); a line (-1) between the halves, the depth flat.
+def plate_regions() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A watershed result of the plate above: its rim in two halves (regions 2 and 3, red and blue) that flooded
+    its floor, on the table (region 1), a line (-1) between the halves. Returns (regions, colour, enclosed)."""
     labels, background = ring_labels()
     enclosed = enclosed_background(labels, background, 100)
     yy, xx = np.mgrid[:40, :40]
@@ -69,11 +71,54 @@ def test_parts_that_flood_one_enclosed_floor_merge_whatever_their_colours():
     regions[:, 20][regions[:, 20] != 1] = -1
     color = np.zeros((40, 40, 3), np.uint8)
     color[regions == 2], color[regions == 3] = (200, 30, 30), (30, 30, 200)
+    return regions, color, enclosed
+
+
+def test_parts_that_flood_one_enclosed_floor_merge_whatever_their_colours():
+    regions, color, enclosed = plate_regions()
     depth = np.full((40, 40), 1.0, np.float32)
     apart = merge_similar(regions, color, depth, 12.0, 0.3, 0.02, 5)
     joined = merge_similar(regions, color, depth, 12.0, 0.3, 0.02, 5, enclosed)
     assert apart.max() == 2                                              # colours too far apart
     assert joined.max() == 1 and np.all(joined[regions >= 2] == 1)
+
+
+def test_a_part_standing_in_front_of_an_enclosed_floor_does_not_join_it():
+    # The plate above, and a box (region 4) in front of its lower edge that flooded 12 px of the floor
+    # (rows 24-26 x columns 16-19); the plate's rim sits 1 cm above its floor, the box 15 cm.
+    regions, color, enclosed = plate_regions()
+    regions[27:36, 14:22] = 4
+    regions[24:27, 16:20] = 4
+    color[regions == 4] = (30, 200, 30)
+    depth = np.where(enclosed > 0, 1.0, 0.99).astype(np.float32)
+    depth[regions == 4] = np.where(enclosed[regions == 4] > 0, 1.0, 0.85)
+    n = int(regions.max()) + 1
+    keys = np.array([1 * n + 2, 1 * n + 3, 1 * n + 4])
+    assert floor_front_step(regions, enclosed, depth, keys, n) == pytest.approx([-0.01, -0.01, -0.15], abs=1e-6)
+    everything = merge_similar(regions, color, depth, 12.0, 0.3, 0.02, 5, enclosed)
+    assert everything.max() == 1                                         # the box joined the plate
+    plate = merge_similar(regions, color, depth, 12.0, 0.3, 0.02, 5, enclosed, enclosing_max_front_m=0.12)
+    assert plate.max() == 2 and len(np.unique(plate[regions == 2])) == 1
+    assert plate[30, 18] != plate[15, 10] and plate[15, 10] == plate[15, 30]   # box apart, both rim halves one
+
+
+def test_a_small_part_joins_the_neighbour_it_shares_the_longest_continuous_line_with():
+    # A banana's stem tip cut off by the convexity test: region 3 (6 x 4 = 24 px, brown) left of region 2
+    # (10 x 20, yellow), a 6-pixel line (-1) between them; region 4 (10 x 4) above region 3, a 4-pixel line.
+    regions = np.ones((30, 40), np.int32)
+    regions[10:20, 12:32], regions[12:18, 7:11], regions[12:18, 11] = 2, 3, -1
+    regions[7:11, 5:15], regions[11, 7:11] = 4, -1
+    color = np.zeros((30, 40, 3), np.uint8)
+    color[regions == 2], color[regions == 3], color[regions == 4] = (230, 220, 40), (90, 60, 20), (40, 40, 200)
+    flat = np.full((30, 40), 1.0, np.float32)
+    assert small_parts(regions, flat, 30, 3, 0.02).tolist() == [[3, 2]]     # 6 continuous crossings beat 4
+    assert small_parts(regions, flat, 24, 3, 0.02).tolist() == []           # 24 px is not under 24
+    stepped = flat.copy()
+    stepped[regions == 2] = 0.9                                             # a 10 cm step: region 4 instead
+    assert small_parts(regions, stepped, 30, 3, 0.02).tolist() == [[3, 4]]
+    apart = merge_similar(regions, color, flat, 12.0, 0.3, 0.02, 3)
+    joined = merge_similar(regions, color, flat, 12.0, 0.3, 0.02, 3, small_part_pixels=30)
+    assert apart.max() == 3 and joined.max() == 2 and joined[15, 8] == joined[15, 20] != joined[8, 10]
 
 
 def test_parts_along_a_long_depth_continuous_line_merge_with_the_rim_rule():
