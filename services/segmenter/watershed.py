@@ -275,7 +275,8 @@ def merge_similar(regions: np.ndarray, color_rgb: np.ndarray, depth_m: np.ndarra
                                           return_counts=True)
         linked = flooded >= min_boundary_px
         if enclosing_max_front_m > 0:
-            linked &= floor_front_step(regions, enclosed, depth_m, floor_region, n) >= -enclosing_max_front_m
+            # NaN (no depth where they meet) does not object, as crossings without depth do not
+            linked &= ~(floor_front_step(regions, enclosed, depth_m, floor_region, n) < -enclosing_max_front_m)
         floor, region = np.divmod(floor_region[linked], n)
         first = np.r_[True, floor[1:] != floor[:-1]][:len(floor)]
         pa, pb = np.r_[pa, region[first][np.cumsum(first) - 1]], np.r_[pb, region]

@@ -100,6 +100,10 @@ def test_a_part_standing_in_front_of_an_enclosed_floor_does_not_join_it():
     plate = merge_similar(regions, color, depth, 12.0, 0.3, 0.02, 5, enclosed, enclosing_max_front_m=0.12)
     assert plate.max() == 2 and len(np.unique(plate[regions == 2])) == 1
     assert plate[30, 18] != plate[15, 10] and plate[15, 10] == plate[15, 30]   # box apart, both rim halves one
+    # without depth on the box, nothing says it stands in front: it joins, as crossings without depth do not object
+    depth[(regions == 4) & (enclosed == 0)] = 0.0
+    assert np.isnan(floor_front_step(regions, enclosed, depth, keys, n)[2])
+    assert merge_similar(regions, color, depth, 12.0, 0.3, 0.02, 5, enclosed, enclosing_max_front_m=0.12).max() == 1
 
 
 def test_a_small_part_joins_the_neighbour_it_shares_the_longest_continuous_line_with():
