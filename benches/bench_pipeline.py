@@ -13,7 +13,8 @@
    loopback, the recorder at ``--rate max`` (as fast as the pipeline
    accepts). Sustained frames/s come from the tracker's track updates;
    per-stage latency (queueing, processing, the wire) from the traces that
-   ride along each frame; busy time per process from the status replies.
+   ride along each frame; busy time per process from the status replies, and
+   the CPU seconds each process used while the frames streamed (/proc).
 4. Losses: features, sequences and triplets published versus received, after
    the stream settled; sequence ids seen on the wire versus labelled.
 5. With ``--offline``: once training settled, the live labels (masks=true)
@@ -88,6 +89,16 @@ def stages_alone(recording: str, extractor_name: str, featurizer_threads: int) -
             "fps": {"segmenter": n / seg_s, "featurizer": n / feat_s, "tracker": n / track_s}}
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far, all its threads (Linux /proc; nan where unreadable)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")   # utime, stime: fields 14 and 15
+
+
 def percentiles(values) -> dict:
     v = np.asarray(values, dtype=float)
     return {"median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99))} if len(v) else {}
@@ -154,6 +165,8 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
         session.declare_subscriber(keys.tracks(), on_tracks)
         session.declare_subscriber(keys.sequences(), on_sequence)
         time.sleep(2.0)   # let the bench's own subscriptions reach the router before frames flow
+        cpu_before = {name: cpu_seconds(child.pid) for name, child in processes.children.items()}
+        cpu_before["bench"] = time.process_time()
         started = time.monotonic()
         camera = ["--camera", deployment.robot] if deployment else []   # a robot may publish only as itself
         processes.start("recorder", SERVICE_MODULES["recorder"], client("recorder") + [
@@ -164,6 +177,11 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
         while "recorder" not in dict(processes.exited()):
             time.sleep(0.2)
         stream_s = time.monotonic() - started
+        # CPU each process used while the frames streamed (the busy times below are wall time, preemption
+        # included); the recorder has exited by now and is not counted
+        stream_cpu = {name: cpu_seconds(child.pid) - cpu_before[name]
+                      for name, child in processes.children.items() if name in cpu_before and child.poll() is None}
+        stream_cpu["bench"] = time.process_time() - cpu_before["bench"]
         # settle: the grapher sends one fresh batch on the final graph, the trainer trains a new Gamma on it,
         # and the grapher publishes labels from that Gamma
         settle_start, status, settled = time.monotonic(), {}, False
@@ -182,7 +200,7 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
     finally:
         processes.stop_all()
     return {"tracks": tracks, "sequences": sequences, "status": status, "table": table, "stream_s": stream_s,
-            "settle_s": settled_s, "settled": settled, "n_frames": n_frames}
+            "stream_cpu_s": stream_cpu, "settle_s": settled_s, "settled": settled, "n_frames": n_frames}
 
 
 def sustained_fps(tracks, skip_fraction: float = 0.1) -> tuple[float, float]:
@@ -243,6 +261,8 @@ def main() -> int:
                         help="torch threads of the featurizer, alone and in the pipeline (default 1: with 2 on a "
                              "busy 2-core machine the CNN ran 10x slower, threads waiting for each other)")
     parser.add_argument("--window", type=int, default=4, help="recorder frames in flight (default 4)")
+    parser.add_argument("--no-alone", action="store_true", help="skip timing the stages alone (saves a few minutes "
+                                                                   "when only the pipeline is compared)")
     parser.add_argument("--nice", type=int, default=10, help="nice of grapher and trainer (default 10, as rws up)")
     parser.add_argument("--settle-timeout", type=float, default=600.0)
     parser.add_argument("--offline", action="store_true", help="also score live labels and run rws eval's method")
@@ -259,20 +279,22 @@ def main() -> int:
     print(f"{args.frames} frames of {source} -> {recording}; extractor {args.extractor}, "
           f"featurizer threads {args.featurizer_threads}, {os.cpu_count()} CPUs", flush=True)
 
-    alone = stages_alone(recording, args.extractor, args.featurizer_threads)
-    slowest = min(alone["fps"], key=alone["fps"].get)
-    print(f"stages alone on {alone['frames']} frames ({alone['masks']} masks): "
-          + ", ".join(f"{k} {v:.1f} frames/s" for k, v in alone["fps"].items()) + f"; slowest: {slowest}"
-          + (f" (featurizer backend {alone['backend']})" if alone["backend"] else ""), flush=True)
+    alone = None if args.no_alone else stages_alone(recording, args.extractor, args.featurizer_threads)
+    if alone:
+        slowest = min(alone["fps"], key=alone["fps"].get)
+        print(f"stages alone on {alone['frames']} frames ({alone['masks']} masks): "
+              + ", ".join(f"{k} {v:.1f} frames/s" for k, v in alone["fps"].items()) + f"; slowest: {slowest}"
+              + (f" (featurizer backend {alone['backend']})" if alone["backend"] else ""), flush=True)
 
     runs = []
     for number, seed in enumerate(args.seeds):
         result = run_pipeline(recording, args, os.path.join(folder, f"seed{seed}"), seed)
         whole, steady = sustained_fps(result["tracks"])
-        ratio = steady / alone["fps"][slowest]
+        ratio = steady / alone["fps"][slowest] if alone else None
         print(f"\npipeline (seed {seed}): {len(result['tracks'])} of {result['n_frames']} frames tracked in "
               f"{result['stream_s']:.1f} s; sustained {steady:.2f} frames/s after warm-up ({whole:.2f} over the whole "
-              f"stream) = {100 * ratio:.0f}% of the slowest stage alone ({slowest}, {alone['fps'][slowest]:.2f} frames/s)")
+              f"stream)" + (f" = {100 * ratio:.0f}% of the slowest stage alone ({slowest}, "
+                            f"{alone['fps'][slowest]:.2f} frames/s)" if alone else ""))
         if result["settled"]:
             print(f"settled (training on the final graph done) {result['settle_s']:.0f} s after the stream")
         else:
@@ -291,6 +313,13 @@ def main() -> int:
                 jobs = sorted(st.get("busy", {}).items(), key=lambda kv: -kv[1]["seconds"])[:4]
                 print(f"  {service:10s} " + "; ".join(f"{j} {v['seconds']:.1f} ({v['count']})" for j, v in jobs))
             run["busy"] = {s: st.get("busy", {}) for s, st in result["status"].items()}
+            cpu = result["stream_cpu_s"]
+            run["stream_cpu_s"] = cpu
+            print(f"CPU seconds per process while the frames streamed ({result['stream_s']:.1f} s x {os.cpu_count()} "
+                  f"CPUs = {result['stream_s'] * os.cpu_count():.0f} CPU-s; ms per frame in brackets): "
+                  + ", ".join(f"{name} {v:.1f} ({1000 * v / result['n_frames']:.0f})"
+                              for name, v in sorted(cpu.items(), key=lambda kv: -kv[1]))
+                  + f"; total {sum(cpu.values()):.1f}")
         print("losses:")
         for name, value in run["losses"].items():
             print(f"  {name}: {value}")

@@ -24,7 +24,11 @@ and by ``rws eval``):
   ``light`` one (everything else) with one thread; ``--threads N``
   overrides it;
 - gives ONNX Runtime (:func:`onnxruntime_session_options`) and OpenVINO
-  (:func:`openvino_config`) the same thread count, with spinning off.
+  (:func:`openvino_config`) the same thread count, with spinning off;
+- bounds open3d's pool to it too (:func:`limit_open3d_threads`): open3d 0.19+
+  computes on oneTBB, which reads neither ``OMP_NUM_THREADS`` nor
+  threadpoolctl, so without it the segmenter's normals and RANSAC ran on
+  every core whatever the process's role.
 
 Nothing here imports torch, onnxruntime or openvino unless asked to
 configure it (a process without torch must not pay for its import).
@@ -97,7 +101,21 @@ def apply_thread_policy(role: str, override: int | None = None, *, uses_torch: b
     from threadpoolctl import threadpool_limits
     threadpool_limits(n)
     _applied = n
+    if "open3d" in sys.modules:     # else its importer calls limit_open3d_threads once it loads it
+        limit_open3d_threads(n)
     return n
+
+
+def limit_open3d_threads(n: int | None = None) -> None:
+    """Bound open3d's thread pool to ``n`` threads (:func:`intra_op_threads` if None); imports open3d.
+
+    open3d before 0.19 ran on OpenMP, which the wait policy and threadpoolctl
+    already reach, and has no such setting: nothing is done there.
+    """
+    import open3d
+    setter = getattr(open3d.utility, "set_max_threads", None)
+    if setter is not None:
+        setter(n if n is not None else intra_op_threads())
 
 
 def intra_op_threads() -> int:

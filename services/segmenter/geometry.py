@@ -12,7 +12,10 @@ import open3d as o3d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from common.threads import limit_open3d_threads
 from common.types import Intrinsics
+
+limit_open3d_threads()  # the process's thread policy, whether it was applied before this import or is after
 
 
 def depth_metres(depth: np.ndarray) -> np.ndarray:

@@ -68,3 +68,21 @@ def test_service_threads_flag_defaults_to_the_role():
     assert parser.parse_args(["--threads", "2"]).threads == 2
     with pytest.raises(SystemExit):
         parser.parse_args(["--threads", "0"])
+
+
+def test_open3d_pool_follows_the_policy_whichever_comes_first():
+    # open3d >= 0.19 computes on oneTBB, which OMP_NUM_THREADS and threadpoolctl do not reach
+    open3d = pytest.importorskip("open3d")
+    if not hasattr(open3d.utility, "set_max_threads"):
+        pytest.skip(f"open3d {open3d.__version__} has no thread limit of its own (it runs on OpenMP)")
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one usable CPU: a limit of one thread is open3d's default here")
+    policy_first = ("from common import threads; threads.apply_thread_policy(threads.LIGHT); "
+                    "import services.segmenter.geometry, open3d; print(open3d.utility.get_max_threads())")
+    import_first = ("import services.segmenter.geometry, open3d; from common import threads; "
+                    "print(open3d.utility.get_max_threads()); threads.apply_thread_policy(threads.LIGHT); "
+                    "print(open3d.utility.get_max_threads()); threads.apply_thread_policy(threads.LIGHT, 2); "
+                    "print(open3d.utility.get_max_threads())")
+    assert run_python(policy_first) == "1"
+    cpus = len(os.sched_getaffinity(0))
+    assert run_python(import_first).split() == [str(cpus), "1", "2"]
