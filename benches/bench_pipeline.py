@@ -90,13 +90,19 @@ def stages_alone(recording: str, extractor_name: str, featurizer_threads: int) -
 
 
 def cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of process ``pid`` so far, all its threads (Linux /proc; nan where unreadable)."""
+    """User + system CPU seconds so far of process ``pid`` and its live child processes (the segmenter's
+    workers), all threads (Linux /proc; nan where unreadable)."""
     try:
         with open(f"/proc/{pid}/stat") as f:
             fields = f.read().rsplit(")", 1)[1].split()
+        children = []
+        for task in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{task}/children") as f:
+                children += [int(c) for c in f.read().split()]
     except OSError:
         return float("nan")
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")   # utime, stime: fields 14 and 15
+    own = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")   # utime, stime: fields 14 and 15
+    return own + sum(cpu_seconds(child) for child in children)
 
 
 def percentiles(values) -> dict:
@@ -141,7 +147,8 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
                                                               "--no-multicast-scouting", "--namespace", namespace])
         session, keys = open_client(endpoint, namespace, 120, deployment.config("client") if deployment else None)
         # as rws up: learning runs at a lower priority than the per-frame stages
-        extra = {"featurizer": ["--extractor", args.extractor, "--threads", str(args.featurizer_threads)],
+        extra = {"segmenter": ["--workers", str(args.segmenter_workers)],
+                 "featurizer": ["--extractor", args.extractor, "--threads", str(args.featurizer_threads)],
                  "grapher": ["--state-dir", os.path.join(folder, "grapher"), "--categories", str(categories),
                              "--nice", str(args.nice), "--seed", str(seed)],
                  "trainer": ["--state-dir", os.path.join(folder, "trainer"), "--nice", str(args.nice), "--seed", str(seed)]}
@@ -260,6 +267,8 @@ def main() -> int:
     parser.add_argument("--featurizer-threads", type=int, default=1,
                         help="torch threads of the featurizer, alone and in the pipeline (default 1: with 2 on a "
                              "busy 2-core machine the CNN ran 10x slower, threads waiting for each other)")
+    parser.add_argument("--segmenter-workers", type=int, default=0,
+                        help="the segmenter's --workers (default 0: its own default, one per CPU up to 2)")
     parser.add_argument("--window", type=int, default=4, help="recorder frames in flight (default 4)")
     parser.add_argument("--no-alone", action="store_true", help="skip timing the stages alone (saves a few minutes "
                                                                    "when only the pipeline is compared)")

@@ -300,6 +300,11 @@ class Service:
         """Run ``job`` on the loop every ``period_s`` seconds."""
         self._timers.append([period_s, time.monotonic() + period_s, job])
 
+    def call_soon(self, job: Callable[[], None]) -> None:
+        """Run ``job`` once on the loop, after the samples queued before it; safe to call from any thread
+        (a worker's done callback hands its result back this way)."""
+        self._inbox.put((None, job, False, None))
+
     def on_stop(self, hook: Callable[[], None]) -> None:
         self._stop_hooks.append(hook)
 
@@ -377,7 +382,9 @@ class Service:
                     item = self._inbox.get(timeout=wait)
                 except queue.Empty:
                     item = None
-                if item is not None:
+                if item is not None and item[0] is None:
+                    self._run_job(item[1])
+                elif item is not None:
                     self._handle(*item)
                 self._run_due_timers()
         finally:
@@ -405,11 +412,14 @@ class Service:
         for timer in self._timers:
             if now >= timer[1]:
                 timer[1] = now + timer[0]
-                try:
-                    with self.timed(f"every {timer[0]:g} s: {getattr(timer[2], '__name__', 'job')}"):
-                        timer[2]()
-                except Exception:  # same as for handlers: log, keep the service alive
-                    log.exception("error in a periodic job of %s", self.name)
+                self._run_job(timer[2], f"every {timer[0]:g} s: ")
+
+    def _run_job(self, job: Callable[[], None], prefix: str = "") -> None:
+        try:
+            with self.timed(prefix + getattr(job, "__name__", "job")):
+                job()
+        except Exception:  # same as for handlers: log, keep the service alive
+            log.exception("error in a job of %s", self.name)
 
     def pending(self) -> int:
         """Samples waiting in the queue."""
