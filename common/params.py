@@ -51,15 +51,24 @@ class StateConflict(ConfigError):
 
 # ---------------------------------------------------------------- value parsers
 
-def positive_int(text: str | int) -> int:
-    """An integer >= 1 (argparse type)."""
+def _int_at_least(text: str | int, low: int) -> int:
     try:
         value = int(text)
     except (TypeError, ValueError):
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
-    if value < 1 or (isinstance(text, float) and text != value):
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}") from None
+    if value < low or (isinstance(text, float) and text != value):
+        raise argparse.ArgumentTypeError(f"must be >= {low}, got {text!r}")
     return value
+
+
+def positive_int(text: str | int) -> int:
+    """An integer >= 1 (argparse type)."""
+    return _int_at_least(text, 1)
+
+
+def non_negative_int(text: str | int) -> int:
+    """An integer >= 0 (argparse type), for counts where 0 means "choose for me"."""
+    return _int_at_least(text, 0)
 
 
 def parse_categories(text: str | int) -> int | str:

@@ -13,13 +13,12 @@ published in the order the frames came.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import time
 from dataclasses import dataclass
 
-import logging
-
-from common.params import add_params, param, params_from_args, positive_int
+from common.params import add_params, non_negative_int, param, params_from_args, positive_int
 from common.runtime import SEGMENTS_CACHE, Received, Service, add_service_arguments, run_service
 from common.streams import FrameGaps
 from common.threads import usable_cpus
@@ -38,7 +37,7 @@ class SegmenterOptions:
 
     max_pending: int = param(4, type=positive_int,
                              help="frames allowed to wait for the segmenter; more are dropped and counted")
-    workers: int = param(0, type=int,
+    workers: int = param(0, type=non_negative_int,
                          help="processes segmenting frames side by side, their masks published in frame order "
                               "(0: one per usable CPU, at most 2; 1: in this process). One frame's segmentation "
                               "is serial Python and numpy, so with one process the pipeline cannot run faster "
@@ -47,8 +46,6 @@ class SegmenterOptions:
 
 def worker_count(requested: int) -> int:
     """SegmenterOptions.workers resolved: ``requested`` itself, or for 0 one per usable CPU, at most 2."""
-    if requested < 0:
-        raise ValueError(f"workers must be 0 (automatic) or a positive count, got {requested}")
     return requested or min(2, usable_cpus())
 
 
