@@ -147,7 +147,7 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
                                                               "--no-multicast-scouting", "--namespace", namespace])
         session, keys = open_client(endpoint, namespace, 120, deployment.config("client") if deployment else None)
         # as rws up: learning runs at a lower priority than the per-frame stages
-        extra = {"segmenter": ["--segment-workers", str(args.segmenter_workers)],
+        extra = {"segmenter": ["--workers", str(args.segmenter_workers)],
                  "featurizer": ["--extractor", args.extractor, "--threads", str(args.featurizer_threads)],
                  "grapher": ["--state-dir", os.path.join(folder, "grapher"), "--categories", str(categories),
                              "--nice", str(args.nice), "--seed", str(seed)],
@@ -268,7 +268,7 @@ def main() -> int:
                         help="torch threads of the featurizer, alone and in the pipeline (default 1: with 2 on a "
                              "busy 2-core machine the CNN ran 10x slower, threads waiting for each other)")
     parser.add_argument("--segmenter-workers", type=int, default=0,
-                        help="the segmenter's --segment-workers (default 0: its own default, one per CPU up to 2)")
+                        help="the segmenter's --workers (default 0: its own default, one per CPU up to 2)")
     parser.add_argument("--window", type=int, default=4, help="recorder frames in flight (default 4)")
     parser.add_argument("--no-alone", action="store_true", help="skip timing the stages alone (saves a few minutes "
                                                                    "when only the pipeline is compared)")

@@ -57,7 +57,6 @@ def cmd_synth(args) -> int:
 
 def add_eval_parser(sub) -> None:
     from services.featurizer.featurize import FeaturizerParams
-    from services.segmenter.parallel import SegmentWorkers
     from services.recorder.datasets import dataset_names
     from services.recorder.ros2.params import BAG_FIELDS, Ros2Params
     from services.tracker.live import LiveTrackParams
@@ -87,7 +86,6 @@ def add_eval_parser(sub) -> None:
     p.add_argument("--json", help="write all numbers to this JSON file")
     p.add_argument("--report", help="write report.md and PNG pictures into this folder")
     add_params(p, FeaturizerParams, only=["extractor", "backend"])
-    add_params(p.add_argument_group("automatic segmentation"), SegmentWorkers)
     p.add_argument("--cache-dir", default=DEFAULT_CACHE, help="where extracted features (and, in its models/, "
                    "the CNN exported for --backend onnxruntime or openvino) are cached")
     p.add_argument("--no-cache", action="store_true", help="always extract features again")
@@ -136,8 +134,7 @@ def _eval_options(args):
                        join_touching=args.join_touching,
                        cache_dir=None if args.no_cache else args.cache_dir, progress=not args.quiet,
                        backend=args.backend, model_cache_dir=os.path.join(args.cache_dir, "models"),
-                       dask_scheduler=args.dask_scheduler, dask_workers=args.dask_workers,
-                       segment_workers=args.segment_workers)
+                       dask_scheduler=args.dask_scheduler, dask_workers=args.dask_workers)
 
 
 def print_tables(results: dict) -> None:

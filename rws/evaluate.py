@@ -34,8 +34,7 @@ from services.grapher.sampling import (mask_triplets, partial_tracks, random_wal
                                        transitive_triplets, without_partial_tracks)
 from services.segmenter.quality import (WorstFrames, assign_instances, combine_by_size, combine_quality,
                                         per_frame_summary, quality_by_size, quality_per_frame, segmentation_quality)
-from services.segmenter.parallel import segmented_in_order
-from services.segmenter.segment import SegmenterParams
+from services.segmenter.segment import SegmenterParams, segment_frame
 from services.tracker.tracking import MIN_TRACK_LENGTH, VideoTracks
 from services.trainer.baselines import dec_labels, deepcluster_labels
 from services.trainer.projection import TrainParams, embed, train_projection
@@ -144,7 +143,7 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
                   extractor: FeatureExtractor, segmenter_params: SegmenterParams | None = None,
                   min_iou: float = 0.3, max_gap: int = 1, min_sequence_length: int = MIN_TRACK_LENGTH,
                   crop_context: float = 0.1, track_by_instance: bool = False, progress: bool = False,
-                  total_frames: int | None = None, join_touching: bool = True, segment_workers: int = 1) -> MaskSet:
+                  total_frames: int | None = None, join_touching: bool = True) -> MaskSet:
     """Segment, track and featurize a stream of (frame, ground truth) pairs.
 
     segmentation : "given" takes masks from the ground truth; "auto" runs the
@@ -158,8 +157,6 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     min_sequence_length : shorter tracked sequences (a mask seen in a few frames
         is usually clutter or a segmentation flicker) are dropped and counted;
         with ``track_by_instance`` the data set's own sequences need only 2 frames.
-    segment_workers : with automatic segmentation, segment the frames in this
-        many worker processes (services.segmenter.parallel; the same masks).
     Frames that cannot be used (no depth for "auto", no ground truth for
     "given", no valid depth pixel) are skipped and counted in ``skipped``.
     """
@@ -224,13 +221,7 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     iterator = tqdm(frames, total=total_frames, desc=f"masks ({segmentation} segmentation)", unit="frame",
                     disable=not progress)
     n_frames = 0
-
-    def to_segment(item: tuple[Frame, GroundTruth | None]) -> Frame | None:
-        frame = item[0]
-        usable = segmentation == "auto" and frame.color.size > 0 and _auto_skip_reason(frame) is None
-        return frame if usable else None
-
-    for (frame, gt), found in segmented_in_order(iterator, to_segment, segmenter_params, segment_workers):
+    for frame, gt in iterator:
         n_frames += 1
         if frame.video_id not in states:
             for other in list(states):
@@ -251,11 +242,13 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
                 continue
             labelled = _gt_segments(frame, gt)
         else:
-            reason = _auto_skip_reason(frame)
-            if reason is not None:
-                skipped.add(reason)
+            if frame.depth_mm is None or frame.intrinsics is None:
+                skipped.add("frames without depth or intrinsics (automatic segmentation)")
                 continue
-            segments = found
+            if not np.any(frame.depth_mm > 0):
+                skipped.add("frames without a valid depth reading")
+                continue
+            segments = segment_frame(frame, segmenter_params)
             labelled = [(s, assign_instances(s, gt.instance_mask) if gt is not None else 0) for s in segments]
             if gt is not None:
                 quality_segments.append(segments)
@@ -300,15 +293,6 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     return MaskSet(np.concatenate(features).astype(np.float32), table[:, 0], table[:, 1], table[:, 2],
                    table[:, 3], table[:, 4], np.stack(thumbnails), sequence_ids, video_ids, dict(skipped), quality,
                    [tile for _, tile in worst])
-
-
-def _auto_skip_reason(frame: Frame) -> str | None:
-    """Why automatic segmentation cannot use ``frame`` (the reason counted in ``skipped``), None if it can."""
-    if frame.depth_mm is None or frame.intrinsics is None:
-        return "frames without depth or intrinsics (automatic segmentation)"
-    if not np.any(frame.depth_mm > 0):
-        return "frames without a valid depth reading"
-    return None
 
 
 def _trained_embedding(masks: MaskSet, triplets: Triplets, params: TrainParams, seed: int) -> np.ndarray:

@@ -17,7 +17,6 @@ from rws.report import draw_accuracy_bars, draw_clusters, draw_graph, draw_segme
 from common.types import Frame, GroundTruth
 from services.featurizer.featurize import FeaturizerParams, extractor_from_params
 from services.recorder.datasets import open_dataset
-from services.segmenter.parallel import worker_count
 from services.segmenter.segment import SegmenterParams
 from services.tracker.tracking import MAX_MASKS_A_FRAME_JOINED, MIN_TRACK_LENGTH
 
@@ -65,7 +64,6 @@ class EvalOptions:
     extractor: str = "efficientnet-lite0"
     methods: MethodParams = field(default_factory=MethodParams)
     segmenter: SegmenterParams = field(default_factory=SegmenterParams)
-    segment_workers: int = 0                # processes for automatic segmentation (SegmentWorkers; 0: auto)
     min_sequence_length: int = MIN_TRACK_LENGTH
     join_touching: bool = True              # automatic segmentation: join tracks that touch (LiveTrackParams)
     cache_dir: str | None = None
@@ -131,8 +129,7 @@ def _evaluate(source: Source, options: EvalOptions, extractor, featurized_on: st
                                  min_sequence_length=options.min_sequence_length,
                                  join_touching=options.join_touching,
                                  track_by_instance=source.one_object_per_video and segmentation == "given",
-                                 progress=options.progress, total_frames=source.total_frames,
-                                 segment_workers=worker_count(options.segment_workers))
+                                 progress=options.progress, total_frames=source.total_frames)
             masks.skipped.update(source.read_summary())  # kept with the cached masks
             return masks
 

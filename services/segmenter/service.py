@@ -6,9 +6,9 @@ counted, so the camera never stalls and memory stays bounded; frames lost
 upstream show as holes in a video's indices and are counted too. Segments
 are reliable (BLOCK, cached, miss detection): once a frame is segmented its
 masks reach the featurizer, even across a featurizer restart within the
-cache bound below. With ``--segment-workers`` above 1 the frames are segmented in
-that many worker processes (segmenter.parallel) and their masks published
-in the order the frames came.
+cache bound below. With ``--workers`` above 1 the frames are segmented in
+that many worker processes (common.workers.OrderedPool) and their masks
+published in the order the frames came.
 """
 from __future__ import annotations
 
@@ -18,13 +18,14 @@ import sys
 import time
 from dataclasses import dataclass
 
-from common.params import add_params, param, params_from_args, positive_int
+from common.params import add_params, non_negative_int, param, params_from_args, positive_int
 from common.runtime import SEGMENTS_CACHE, Received, Service, add_service_arguments, run_service
 from common.streams import FrameGaps
+from common.threads import usable_cpus
 from common.types import Frame, Segment
 from common.wire import append_trace, encode_segments, split_frame
 from common.workers import OrderedPool
-from services.segmenter.parallel import SegmentWorkers, segment_in_worker, start_worker, worker_count
+from services.segmenter.parallel import segment_in_worker, start_worker
 from services.segmenter.segment import SegmenterParams, segment_frame
 
 log = logging.getLogger(__name__)
@@ -36,13 +37,22 @@ class SegmenterOptions:
 
     max_pending: int = param(4, type=positive_int,
                              help="frames allowed to wait for the segmenter; more are dropped and counted")
+    workers: int = param(0, type=non_negative_int,
+                         help="processes segmenting frames side by side, their masks published in frame order "
+                              "(0: one per usable CPU, at most 2; 1: in this process). One frame's segmentation "
+                              "is serial Python and numpy, so with one process the pipeline cannot run faster "
+                              "than one core segments")
+
+
+def worker_count(requested: int) -> int:
+    """SegmenterOptions.workers resolved: ``requested`` itself, or for 0 one per usable CPU, at most 2."""
+    return requested or min(2, usable_cpus())
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="rws run segmenter", description="Segment RGB-D frames into object masks.")
     add_service_arguments(p)
     add_params(p, SegmenterOptions)
-    add_params(p, SegmentWorkers)
     add_params(p.add_argument_group("segmentation"), SegmenterParams)
     return p
 
@@ -52,7 +62,7 @@ class SegmenterWiring:
         self.service, self.params = service, params_from_args(SegmenterParams, args)
         options = params_from_args(SegmenterOptions, args)
         self.gaps = FrameGaps()
-        workers = worker_count(params_from_args(SegmentWorkers, args).segment_workers)
+        workers = worker_count(options.workers)
         self.pool = None
         if workers > 1:
             self.pool = OrderedPool(segment_in_worker, workers, start_worker,

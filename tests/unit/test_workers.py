@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
-import json
 import os
 import time
 
@@ -119,36 +118,3 @@ def _alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
-
-
-def test_segmented_in_order_passes_unsegmented_items_through_in_place(tmp_path):
-    from common.recording import iter_recording
-    from rws.testing.live import tiny_recording
-    from services.segmenter.parallel import segmented_in_order
-    from services.segmenter.segment import SegmenterParams, segment_frame
-    frames = [f for f, _ in itertools.islice(iter_recording(tiny_recording(tmp_path / "t.mcap", scenes=1)), 5)]
-    skip = {1, 3}       # items whose frame is not to be segmented (a frame without depth, say)
-    out = list(segmented_in_order(list(enumerate(frames)), lambda item: None if item[0] in skip else item[1],
-                                  SegmenterParams(), workers=2))
-    assert [number for (number, _), _ in out] == [0, 1, 2, 3, 4]
-    for (number, frame), segments in out:
-        if number in skip:
-            assert segments is None
-        else:
-            assert [s.box for s in segments] == [s.box for s in segment_frame(frame, SegmenterParams())]
-
-
-def test_rws_eval_masks_are_the_same_with_two_segmenting_processes(tmp_path):
-    from common.recording import iter_recording
-    from rws.evaluate import collect_masks
-    from rws.testing.live import tiny_recording
-    from services.featurizer.extractors import make_extractor
-    recording = tiny_recording(tmp_path / "t.mcap", scenes=2)
-    one, two = (collect_masks(iter_recording(recording), "auto", make_extractor("hog-color"), segment_workers=n,
-                              min_sequence_length=2) for n in (1, 2))
-    assert len(one.features) > 0 and one.sequence_ids == two.sequence_ids
-    for name in ("features", "sequence_index", "video_index", "frame_index", "category", "instance", "thumbnails"):
-        assert np.array_equal(getattr(one, name), getattr(two, name)), name
-    # the segmentation scores, compared as text because an empty size class scores NaN (NaN != NaN)
-    assert json.dumps(one.segmentation, sort_keys=True) == json.dumps(two.segmentation, sort_keys=True)
-    assert one.skipped == two.skipped
