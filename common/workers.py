@@ -57,7 +57,7 @@ class OrderedPool:
         self.function, self.workers = function, int(workers)
         self.initializer, self.initargs, self.on_done = initializer, initargs, on_done
         self._executor: ProcessPoolExecutor | None = None
-        self._in_flight: deque[tuple[Any, Future]] = deque()
+        self._in_flight: deque[tuple[Any, Future, ProcessPoolExecutor]] = deque()
         self.restarts = 0       # pools started again after a worker process died
 
     def _pool(self) -> ProcessPoolExecutor:
@@ -87,7 +87,7 @@ class OrderedPool:
             future = self._pool().submit(self.function, item)
         if self.on_done is not None:
             future.add_done_callback(lambda _: self.on_done())
-        self._in_flight.append((context, future))
+        self._in_flight.append((context, future, self._executor))
         return done
 
     def finished(self, wait_for: int = 0) -> list[Done]:
@@ -97,11 +97,11 @@ class OrderedPool:
         done: list[Done] = []
         broken = False
         while self._in_flight and (len(done) < wait_for or self._in_flight[0][1].done()):
-            context, future = self._in_flight.popleft()
+            context, future, executor = self._in_flight.popleft()
             try:
                 done.append(Done(context, result=future.result()))
             except BrokenProcessPool as exc:
-                broken = True
+                broken |= executor is self._executor    # not a pool that was already replaced
                 done.append(Done(context, error=exc))
             except Exception as exc:     # the function's own error, raised in the worker
                 done.append(Done(context, error=exc))
