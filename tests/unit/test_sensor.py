@@ -36,13 +36,23 @@ def digest(config):
 
 # ---------------------------------------------------------------- the ideal sensor is today's renderer
 
+# (turntable, tabletop) digests of the configs below, rendered by the code before the sensor models existed
+# (the parent of ee64e8d). The renderer's floating point depends on the library versions, so each pair is
+# from one environment: the first from the one the sensor models were written in, the second with open3d
+# 0.20.0, opencv-python-headless 5.1.0.95 and numpy 2.4.6 (where the first pair no longer reproduces).
+ORIGINAL_RENDERINGS = {
+    ("4eed371fe9f6393cd8dfb37ca908f83ec76b05e8ae306e5c971d758ec1680d17",
+     "a698814e802ee81781515e633ffdc5e854a40ef7d51c6d67c0166d2aec9260fa"),
+    ("1fc770706e9d25d7d83eada0add46bdc0621bc4d0ece36b655740bcfa98ddc05",
+     "0f48f7c1ecb7bc10813279995e40c91a0794ea790a51e019ff26b865d4929919"),
+}
+
+
 def test_ideal_sensor_gives_the_original_rendering_bit_for_bit():
-    # Digests of these configs rendered by the code before the sensor models existed (same machine/env).
     small = dict(width=160, height=120, frames_per_video=2, sensor="ideal", seed=5)
     turntable = preset_config("turntable", n_categories=2, instances_per_category=2, videos_per_instance=1, **small)
     tabletop = preset_config("tabletop", n_categories=3, instances_per_category=2, n_scenes=1, **small)
-    assert digest(turntable) == "4eed371fe9f6393cd8dfb37ca908f83ec76b05e8ae306e5c971d758ec1680d17"
-    assert digest(tabletop) == "a698814e802ee81781515e633ffdc5e854a40ef7d51c6d67c0166d2aec9260fa"
+    assert (digest(turntable), digest(tabletop)) in ORIGINAL_RENDERINGS
 
 
 def test_the_realistic_sensor_is_the_default_and_seeded():
