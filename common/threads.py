@@ -25,7 +25,7 @@ and by ``rws eval``):
   overrides it;
 - gives ONNX Runtime (:func:`onnxruntime_session_options`) and OpenVINO
   (:func:`openvino_config`) the same thread count, with spinning off;
-- bounds open3d's pool to it too (:func:`limit_open3d_threads`): open3d 0.19+
+- bounds open3d's pool to it too (:func:`limit_open3d_threads`): open3d 0.20
   computes on oneTBB, which reads neither ``OMP_NUM_THREADS`` nor
   threadpoolctl, so without it the segmenter's normals and RANSAC ran on
   every core whatever the process's role.
@@ -109,8 +109,8 @@ def apply_thread_policy(role: str, override: int | None = None, *, uses_torch: b
 def limit_open3d_threads(n: int | None = None) -> None:
     """Bound open3d's thread pool to ``n`` threads (:func:`intra_op_threads` if None); imports open3d.
 
-    open3d before 0.19 ran on OpenMP, which the wait policy and threadpoolctl
-    already reach, and has no such setting: nothing is done there.
+    An open3d without ``set_max_threads`` (an older release, on OpenMP, which the wait policy and
+    threadpoolctl already reach) is left as it is.
     """
     import open3d
     setter = getattr(open3d.utility, "set_max_threads", None)

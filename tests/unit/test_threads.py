@@ -71,7 +71,7 @@ def test_service_threads_flag_defaults_to_the_role():
 
 
 def test_open3d_pool_follows_the_policy_whichever_comes_first():
-    # open3d >= 0.19 computes on oneTBB, which OMP_NUM_THREADS and threadpoolctl do not reach
+    # open3d 0.20 computes on oneTBB, which OMP_NUM_THREADS and threadpoolctl do not reach
     open3d = pytest.importorskip("open3d")
     if not hasattr(open3d.utility, "set_max_threads"):
         pytest.skip(f"open3d {open3d.__version__} has no thread limit of its own (it runs on OpenMP)")
