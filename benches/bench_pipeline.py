@@ -151,7 +151,8 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
                  "featurizer": ["--extractor", args.extractor, "--threads", str(args.featurizer_threads)],
                  "grapher": ["--state-dir", os.path.join(folder, "grapher"), "--categories", str(categories),
                              "--nice", str(args.nice), "--seed", str(seed)],
-                 "trainer": ["--state-dir", os.path.join(folder, "trainer"), "--nice", str(args.nice), "--seed", str(seed)]}
+                 "trainer": ["--state-dir", os.path.join(folder, "trainer"), "--nice", str(args.nice), "--seed", str(seed)]
+                 + (["--epochs-per-batch", str(args.trainer_epochs_per_batch)] if args.trainer_epochs_per_batch else [])}
         for name in ("segmenter", "featurizer", "tracker", "grapher", "trainer"):
             processes.start(name, SERVICE_MODULES[name], client(name) + extra.get(name, []))
         deadline = time.monotonic() + 300
@@ -269,6 +270,8 @@ def main() -> int:
                              "busy 2-core machine the CNN ran 10x slower, threads waiting for each other)")
     parser.add_argument("--segmenter-workers", type=int, default=0,
                         help="the segmenter's --workers (default 0: its own default, one per CPU up to 2)")
+    parser.add_argument("--trainer-epochs-per-batch", type=int, default=0,
+                        help="the trainer's --epochs-per-batch (default 0: the trainer's own default)")
     parser.add_argument("--window", type=int, default=4, help="recorder frames in flight (default 4)")
     parser.add_argument("--no-alone", action="store_true", help="skip timing the stages alone (saves a few minutes "
                                                                    "when only the pipeline is compared)")
