@@ -27,8 +27,9 @@ and by ``rws eval``):
   (:func:`openvino_config`) the same thread count, with spinning off;
 - bounds open3d's pool to it too (:func:`limit_open3d_threads`): open3d 0.20
   computes on oneTBB, which reads neither ``OMP_NUM_THREADS`` nor
-  threadpoolctl, so without it the segmenter's normals and RANSAC ran on
-  every core whatever the process's role.
+  threadpoolctl, so without it the synthetic renderer's ray casting ran on
+  every core whatever the process's role (the segmenter, which used open3d
+  for normals and RANSAC until it computed them itself, did the same).
 
 Nothing here imports torch, onnxruntime or openvino unless asked to
 configure it (a process without torch must not pay for its import).

@@ -18,7 +18,10 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from common.threads import limit_open3d_threads
 from common.types import Intrinsics
+
+limit_open3d_threads()  # the process's thread policy, whether it was applied before this import or is after
 
 PATTERNS = ("plain", "stripes", "sectors", "checks", "dots", "gradient", "noise", "wood", "bricks")
 

@@ -8,14 +8,10 @@ origin).
 from __future__ import annotations
 
 import numpy as np
-import open3d as o3d
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from common.threads import limit_open3d_threads
 from common.types import Intrinsics
-
-limit_open3d_threads()  # the process's thread policy, whether it was applied before this import or is after
 
 
 def depth_metres(depth: np.ndarray) -> np.ndarray:
@@ -50,7 +46,7 @@ def remove_planes(points: np.ndarray, distance_m: float, iterations: int, max_pl
                   distance_growth: float = 0.0) -> tuple[np.ndarray, list[np.ndarray]]:
     """Find up to ``max_planes`` large planes (table, back wall) and cut them away.
 
-    RANSAC (open3d ``segment_plane``) runs on an evenly strided subsample of
+    RANSAC (:func:`ransac_plane`) runs on an evenly strided subsample of
     at most ``sample_points`` of the points still searched, because the plane
     model is found as reliably from a few thousand points as from all of
     them; inliers are then counted on all points.  A plane is accepted only
@@ -87,13 +83,7 @@ def remove_planes(points: np.ndarray, distance_m: float, iterations: int, max_pl
         if len(planes) == max_planes or len(candidates) < min_inliers:
             break
         sample = candidates[:: max(1, len(candidates) // sample_points)]
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[sample]))
-        # segment_plane draws its samples from open3d's global generator; probability=1 turns off
-        # its early stop, which otherwise makes the result vary between runs with the same seed.
-        o3d.utility.random.seed(seed + k)
-        model, _ = cloud.segment_plane(distance_threshold=distance_m, ransac_n=3, num_iterations=iterations,
-                                       probability=1.0)
-        plane = np.asarray(model, dtype=np.float64) / np.linalg.norm(model[:3])
+        plane = ransac_plane(points[sample], distance_m, iterations, np.random.default_rng([seed, k]))
         if plane[3] < 0:  # the camera (origin) has signed distance d: make it positive
             plane = -plane
         signed = points @ plane[:3] + plane[3]
@@ -115,17 +105,89 @@ def remove_planes(points: np.ndarray, distance_m: float, iterations: int, max_pl
     return keep, planes
 
 
-def point_normals(points: np.ndarray, radius_m: float, max_neighbours: int) -> np.ndarray:
-    """Unit surface normal of every point, oriented towards the camera.
+def ransac_plane(points: np.ndarray, distance_m: float, iterations: int, rng: np.random.Generator) -> np.ndarray:
+    """The plane through the most points within ``distance_m``, refined by least squares on them.
 
-    open3d PCA over the at most ``max_neighbours`` nearest points within
-    ``radius_m``.  Returns (N, 3).
+    All ``iterations`` hypotheses (planes through 3 random points) are scored in one matrix product, in
+    float32: a count within a centimetre does not need float64, and this is 3-4x faster than open3d's
+    ``segment_plane`` loop on the segmenter's 2,000-point subsample.  Returns (4,) [a, b, c, d], unit normal.
     """
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=max_neighbours))
-    normals = np.asarray(cloud.normals)
+    corners = points[rng.integers(0, len(points), size=(iterations, 3))]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    length = np.linalg.norm(normals, axis=1)
+    normals /= np.maximum(length, 1e-12)[:, None]
+    offsets = -np.einsum("ij,ij->i", normals, corners[:, 0])
+    distance = points.astype(np.float32) @ normals.T.astype(np.float32)
+    distance += offsets.astype(np.float32)
+    np.abs(distance, out=distance)
+    counts = np.count_nonzero(distance <= distance_m, axis=0)
+    counts[length <= 1e-12] = -1  # three collinear (or repeated) points span no plane
+    inliers = points[distance[:, int(np.argmax(counts))] <= distance_m]
+    centre = inliers.mean(axis=0)
+    normal = np.linalg.eigh((inliers - centre).T @ (inliers - centre))[1][:, 0]
+    return np.r_[normal, -normal @ centre]
+
+
+def image_normals(points: np.ndarray, pixel: np.ndarray, shape: tuple[int, int], radius_px: int,
+                  max_step_m: float) -> np.ndarray:
+    """Unit surface normal of every point, oriented towards the camera, from its neighbours in the image.
+
+    points (N, 3) and their flat pixel indices into an (H, W) image.  The normal is the direction of least
+    spread (PCA) of the points in the (2 ``radius_px`` + 1)^2 window around a point's pixel, leaving out
+    window pixels that are not in ``points`` and those more than ``max_step_m`` in front of or behind it
+    (another surface across an occlusion edge).  The depth image is organised, so the window replaces a
+    3-D nearest-neighbour search: at 320x240 and 0.5-1.5 m a 5x5 window holds about the 20 nearest points
+    within 1.5 cm that a k-d tree search would find.  A point with fewer than 3 such neighbours faces the
+    camera.  Returns (N, 3) float64.
+    """
+    height, width = shape
+    padded_width = width + 2 * radius_px
+    v, u = np.divmod(pixel, width)
+    centre = (v + radius_px) * padded_width + u + radius_px
+    grid = np.zeros(((height + 2 * radius_px) * padded_width, 4), dtype=np.float32)
+    grid[centre, :3] = points
+    grid[centre, 3] = 1.0
+    xs, ys, zs, present = grid.T
+    x0, y0, z0 = (points[:, a].astype(np.float32) for a in range(3))
+    sums = np.zeros((10, len(points)), dtype=np.float32)  # count, first and second moments about the point
+    for dy in range(-radius_px, radius_px + 1):
+        for dx in range(-radius_px, radius_px + 1):
+            neighbour = centre + dy * padded_width + dx
+            z = zs[neighbour] - z0
+            weight = present[neighbour] * (np.abs(z) <= max_step_m)
+            x, y = (xs[neighbour] - x0) * weight, (ys[neighbour] - y0) * weight
+            z *= weight
+            for row, value in enumerate((weight, x, y, z, x * x, x * y, x * z, y * y, y * z, z * z)):
+                sums[row] += value
+    count = np.maximum(sums[0], 1.0)
+    mean = sums[1:4] / count
+    xx, xy, xz, yy, yz, zz = (sums[4 + k] / count - mean[a] * mean[b]
+                              for k, (a, b) in enumerate(((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))))
+    normals = _least_spread_direction(xx, xy, xz, yy, yz, zz).astype(np.float64)
+    normals[sums[0] < 3] = (0.0, 0.0, -1.0)
     normals[np.einsum("ij,ij->i", normals, points) > 0] *= -1  # the camera is at the origin
     return normals
+
+
+def _least_spread_direction(xx, xy, xz, yy, yz, zz) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of each symmetric 3x3 matrix [[xx, xy, xz], [xy, yy, yz],
+    [xz, yz, zz]] (arrays of N), in closed form: the eigenvalue by the trigonometric solution of the
+    characteristic cubic, the vector as the longest cross product of two rows of (C - lambda I).  Per-matrix
+    LAPACK calls would cost more than the whole normal estimate."""
+    mean = (xx + yy + zz) / 3
+    a, d, f = xx - mean, yy - mean, zz - mean
+    off = xy * xy + xz * xz + yz * yz
+    scale = np.sqrt(np.maximum((a * a + d * d + f * f + 2 * off) / 6, 1e-30))
+    determinant = a * (d * f - yz * yz) - xy * (xy * f - yz * xz) + xz * (xy * yz - d * xz)
+    angle = np.arccos(np.clip(determinant / (2 * scale ** 3), -1.0, 1.0)) / 3
+    smallest = mean + 2 * scale * np.cos(angle + 2 * np.pi / 3)
+    rows = (np.stack([xx - smallest, xy, xz], 1), np.stack([xy, yy - smallest, yz], 1),
+            np.stack([xz, yz, zz - smallest], 1))
+    candidates = np.stack([np.cross(rows[0], rows[1]), np.cross(rows[0], rows[2]), np.cross(rows[1], rows[2])])
+    lengths = np.einsum("cni,cni->cn", candidates, candidates)
+    best = np.argmax(lengths, axis=0)
+    chosen = candidates[best, np.arange(len(best))]
+    return chosen / np.sqrt(np.maximum(lengths[best, np.arange(len(best))], 1e-30))[:, None]
 
 
 def supervoxels(points: np.ndarray, normals: np.ndarray, voxel_m: float, normal_bins: int,

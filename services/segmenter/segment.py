@@ -12,10 +12,10 @@ five steps, each a small function in :mod:`.cleanup`, :mod:`.geometry` or
    depth pixels (0 / NaN / inf or outside [min_depth_m, max_depth_m] are
    ignored) with the pinhole intrinsics.
 2. Remove up to ``max_planes`` support planes (the table, a back wall) with
-   seeded open3d RANSAC and keep only points on the camera side of each.  The
+   seeded RANSAC and keep only points on the camera side of each.  The
    inlier band widens with depth (``plane_distance_growth``), as the error of
    a triangulating depth sensor does (with z^2).
-3. Estimate point normals (open3d) and over-segment the points into
+3. Estimate point normals (PCA over each point's window in the image) and over-segment the points into
    supervoxels: voxel-grid cells of ``voxel_m``, split by quantised normal
    direction so that no patch straddles a fold, each with a centroid and a
    mean normal.  A fixed grid is used instead of seeded region growing
@@ -68,7 +68,7 @@ from common.params import param, positive_int
 from common.types import Frame, Segment
 from services.segmenter.cleanup import fill_small_holes, remove_flying_pixels
 from services.segmenter.geometry import (back_project, convex_components, depth_metres, pixel_adjacency,
-                                         point_normals, remove_planes, supervoxels)
+                                         image_normals, remove_planes, supervoxels)
 from services.segmenter.watershed import enclosed_background, merge_similar, watershed_markers
 
 
@@ -105,9 +105,11 @@ class SegmenterParams:
                                                        "geometry.remove_planes).")
     plane_sample_points: int = param(2000, help="RANSAC runs on an evenly strided subsample of about this "
                                                 "many points (count).")
-    voxel_m: float = param(0.015, help="Supervoxel (voxel-grid cell) edge length (m); also the radius of the "
-                                       "point-normal estimate.")
-    normal_max_neighbours: int = param(20, help="Most neighbours (count) in each point's normal estimate.")
+    voxel_m: float = param(0.015, help="Supervoxel (voxel-grid cell) edge length (m); also the farthest a "
+                                       "neighbour may be in depth in a point's normal estimate.")
+    normal_radius_px: int = param(2, type=positive_int,
+                                  help="A point's normal is estimated from the points in the square of this "
+                                       "half-width (px) around its pixel.")
     normal_bins: int = param(3, help="Supervoxel cells are split by normal direction into this many bins per "
                                      "normal component (count).")
     min_voxel_points: int = param(4, help="Normal-direction pieces of a cell with fewer points (count) join "
@@ -234,7 +236,7 @@ def _label_convex_segments(frame: Frame, params: SegmenterParams
     points, pixel = points[keep], pixel[keep]
     if len(points) == 0:
         return labels, background, depth_m, support_depth
-    normals = point_normals(points, params.voxel_m, params.normal_max_neighbours)
+    normals = image_normals(points, pixel, depth_m.shape, params.normal_radius_px, params.voxel_m)
     cell, centroids, normals = supervoxels(points, normals, params.voxel_m, params.normal_bins,
                                            params.min_voxel_points)
     if len(centroids) == 0:

@@ -78,8 +78,8 @@ def test_open3d_pool_follows_the_policy_whichever_comes_first():
     if len(os.sched_getaffinity(0)) < 2:
         pytest.skip("one usable CPU: a limit of one thread is open3d's default here")
     policy_first = ("from common import threads; threads.apply_thread_policy(threads.LIGHT); "
-                    "import services.segmenter.geometry, open3d; print(open3d.utility.get_max_threads())")
-    import_first = ("import services.segmenter.geometry, open3d; from common import threads; "
+                    "import services.recorder.render, open3d; print(open3d.utility.get_max_threads())")
+    import_first = ("import services.recorder.render, open3d; from common import threads; "
                     "print(open3d.utility.get_max_threads()); threads.apply_thread_policy(threads.LIGHT); "
                     "print(open3d.utility.get_max_threads()); threads.apply_thread_policy(threads.LIGHT, 2); "
                     "print(open3d.utility.get_max_threads())")
