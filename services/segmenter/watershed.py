@@ -28,6 +28,15 @@ _OUTSIDE = -2   # padding label beyond the image border
 _CROSSINGS = ((0, 1), (1, 0))
 
 
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """``mask`` with every region it encloses filled: ``scipy.ndimage.binary_fill_holes`` (4-connected
+    background) in one ``cv2.floodFill`` of the background reachable from the border, about 10x faster."""
+    padded = np.zeros((mask.shape[0] + 2, mask.shape[1] + 2), np.uint8)
+    padded[1:-1, 1:-1] = mask
+    cv2.floodFill(padded, None, (0, 0), 2, flags=4)
+    return padded[1:-1, 1:-1] != 2
+
+
 def enclosed_background(labels: np.ndarray, background: np.ndarray, min_pixels: int) -> np.ndarray:
     """Background that segments enclose in the image, as (H, W) int32 component ids >= 1 (0 elsewhere).
 
@@ -38,7 +47,7 @@ def enclosed_background(labels: np.ndarray, background: np.ndarray, min_pixels: 
     """
     objects = labels > 0
     closed = cv2.morphologyEx(objects.astype(np.uint8), cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)) > 0
-    inside = ndimage.binary_fill_holes(closed) & ~objects & background
+    inside = fill_holes(closed) & ~objects & background
     n, components, stats, _ = cv2.connectedComponentsWithStats(inside.astype(np.uint8), connectivity=4)
     large = stats[:, cv2.CC_STAT_AREA] >= min_pixels
     large[0] = False                                       # component 0: not enclosed

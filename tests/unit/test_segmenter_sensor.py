@@ -10,8 +10,8 @@ from rws.testing import scenes
 from services.segmenter.geometry import remove_planes
 from services.segmenter.quality import assign_instances
 from services.segmenter.segment import SegmenterParams, segment_frame
-from services.segmenter.watershed import (BACKGROUND, enclosed_background, floor_front_step, merge_similar, small_parts,
-                                         watershed_markers)
+from services.segmenter.watershed import (BACKGROUND, enclosed_background, fill_holes, floor_front_step, merge_similar,
+                                         small_parts, watershed_markers)
 
 
 def floor_and_box(scatter_m: float) -> np.ndarray:
@@ -45,6 +45,20 @@ def ring_labels() -> tuple[np.ndarray, np.ndarray]:
     labels[19:21, 28:32] = 0                       # the gap
     background = labels == 0
     return labels, background
+
+
+def test_fill_holes_fills_what_scipy_fills():
+    from scipy import ndimage
+    rng = np.random.default_rng(0)
+    for density in (0.2, 0.5, 0.8):  # few, many and nearly all pixels set: holes of every shape and size
+        mask = rng.random((60, 80)) < density
+        np.testing.assert_array_equal(fill_holes(mask), ndimage.binary_fill_holes(mask))
+    ring = np.zeros((9, 9), bool)
+    ring[2:7, 2:7] = True
+    ring[3:6, 3:6] = False
+    ring[0, :] = True  # touching the border does not enclose anything
+    filled = fill_holes(ring)
+    assert filled[3:6, 3:6].all() and not filled[1, 0] and filled.sum() == ring.sum() + 9
 
 
 def test_background_enclosed_by_segments_is_left_to_the_watershed():
