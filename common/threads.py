@@ -30,6 +30,9 @@ and by ``rws eval``):
   threadpoolctl, so without it the synthetic renderer's ray casting ran on
   every core whatever the process's role (the segmenter, which used open3d
   for normals and RANSAC until it computed them itself, did the same).
+- bounds OpenCV's pool the same way where cv2 is loaded (``cv2.setNumThreads``):
+  its watershed and morphology took a second core in each of the
+  segmenter's one-thread workers.
 
 Nothing here imports torch, onnxruntime or openvino unless asked to
 configure it (a process without torch must not pay for its import).
@@ -90,8 +93,9 @@ def apply_thread_policy(role: str, override: int | None = None, *, uses_torch: b
 
     torch gets ``torch.set_num_threads`` when ``uses_torch`` or when it is
     already imported; the BLAS and OpenMP pools loaded so far are limited
-    with threadpoolctl; ONNX Runtime and OpenVINO sessions built afterwards
-    read :func:`intra_op_threads`.
+    with threadpoolctl, and OpenCV's and open3d's pools if they are loaded;
+    ONNX Runtime and OpenVINO sessions built afterwards read
+    :func:`intra_op_threads`.
     """
     global _applied
     prefer_passive_wait()
@@ -104,6 +108,8 @@ def apply_thread_policy(role: str, override: int | None = None, *, uses_torch: b
     _applied = n
     if "open3d" in sys.modules:     # else its importer calls limit_open3d_threads once it loads it
         limit_open3d_threads(n)
+    if "cv2" in sys.modules:        # the services import it before they start; rws eval's COMPUTE is its default
+        sys.modules["cv2"].setNumThreads(n)
     return n
 
 

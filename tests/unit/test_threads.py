@@ -70,6 +70,15 @@ def test_service_threads_flag_defaults_to_the_role():
         parser.parse_args(["--threads", "0"])
 
 
+def test_opencv_pool_follows_the_policy():
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one usable CPU: a limit of one thread is OpenCV's default here")
+    code = ("import cv2; from common import threads; print(cv2.getNumThreads()); "
+            "threads.apply_thread_policy(threads.LIGHT); print(cv2.getNumThreads()); "
+            "threads.apply_thread_policy(threads.LIGHT, 2); print(cv2.getNumThreads())")
+    assert run_python(code).split()[1:] == ["1", "2"]
+
+
 def test_open3d_pool_follows_the_policy_whichever_comes_first():
     # open3d 0.20 computes on oneTBB, which OMP_NUM_THREADS and threadpoolctl do not reach
     open3d = pytest.importorskip("open3d")
