@@ -9,7 +9,7 @@ import sys
 import tempfile
 
 from rws import certs, live
-from common.params import add_params, params_from_args, parse_categories, positive_int
+from common.params import add_params, non_negative_int, params_from_args, parse_categories, positive_int
 from common.recording import RecordingError
 
 DEFAULT_CACHE = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "rws")
@@ -30,7 +30,7 @@ def add_synth_parser(sub) -> None:
     p.add_argument("--preset", choices=preset_names(), default="turntable",
                    help="turntable: one object per video rotating a full turn (CORe50-like); "
                         "tabletop: 3-6 objects on a table seen by a moving camera (YCB-like)")
-    p.add_argument("--seed", type=int, default=0, help="random seed; the same seed gives the same recording")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed; the same seed gives the same recording")
     p.add_argument("--out", required=True, help="output MCAP file")
     p.add_argument("--rendered-categories", type=_positive_int,
                    help="how many categories to render (preset default: 10)")
@@ -196,7 +196,7 @@ def add_demo_parser(sub) -> None:
                                    "and Table II; with --out, keeps the recording, JSON and report there.")
     p.add_argument("--out", help="folder that keeps the recording, results.json and report/ (default: a "
                                  "temporary folder, removed at the end)")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the generated recording")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed of the generated recording")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
 

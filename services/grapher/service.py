@@ -52,7 +52,7 @@ import zenoh
 from common.codec import OUT_OF_RANGE, MessageError
 from common.journal import Journal, JournalRecord
 from common.params import (KEEP, RESET, add_params, add_state_arguments, flags, param, params_from_args,
-                           parse_categories, positive_int, resolve_saved_state,
+                           non_negative_int, parse_categories, positive_int, resolve_saved_state,
                            state_differences)
 from common.runtime import (LABEL_EVENTS_CACHE, MODEL_CACHE, SEQUENCES_CACHE, TRIPLETS_CACHE, Received, Service,
                             add_service_arguments, default_state_dir, run_service)
@@ -100,7 +100,7 @@ class GrapherOptions:
     refresh_min_s: float = param(3.0, help="seconds between label refreshes")
     kmeans_n_init: int = param(10, type=positive_int, help="k-means restarts for labels (as offline)")
     snapshot_every_s: float = param(30.0, help="seconds between snapshots")
-    seed: int = param(0, help="seed of every k-means and walk (batch b uses seed + b)")
+    seed: int = param(0, type=non_negative_int, help="seed of every k-means and walk (batch b uses seed + b)")
 
 
 # what the saved state holds besides GraphParams, and is compared with the flags on a restart

@@ -30,7 +30,7 @@ import zenoh
 
 from common.keys import check_chunk
 from common.messages import encode_frame, encode_ground_truth
-from common.params import add_params, params_from_args
+from common.params import add_params, non_negative_int, params_from_args, positive_int
 from common.recording import RecordingInfo, iter_recording, read_info
 from common.runtime import VIDEO_END_CACHE, Service, add_service_arguments, run_service
 from common.types import Frame, GroundTruth
@@ -55,20 +55,20 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--ros2", action="store_true",
                         help="stream a ROS 2 robot's camera topics, subscribed over Zenoh (no ROS installation)")
     p.add_argument("--root", help="--dataset: the data set's folder")
-    p.add_argument("--stride", type=int, default=1, help="--dataset: keep every n-th frame")
-    p.add_argument("--seed", type=int, default=0, help="--synth: seed")
-    p.add_argument("--rendered-categories", type=int, help="--synth: how many categories to render")
-    p.add_argument("--instances", type=int, help="--synth: instances per category")
-    p.add_argument("--scenes", type=int, help="--synth tabletop: number of videos")
-    p.add_argument("--videos-per-instance", type=int, help="--synth turntable: videos of each instance")
-    p.add_argument("--frames", type=int, help="--synth: frames per video")
+    p.add_argument("--stride", type=positive_int, default=1, help="--dataset: keep every n-th frame")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="--synth: seed")
+    p.add_argument("--rendered-categories", type=positive_int, help="--synth: how many categories to render")
+    p.add_argument("--instances", type=positive_int, help="--synth: instances per category")
+    p.add_argument("--scenes", type=positive_int, help="--synth tabletop: number of videos")
+    p.add_argument("--videos-per-instance", type=positive_int, help="--synth turntable: videos of each instance")
+    p.add_argument("--frames", type=positive_int, help="--synth: frames per video")
     add_params(p.add_argument_group("--synth sensor"), SensorChoice)
-    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--max-frames", type=positive_int, help="stop after this many frames")
     add_params(p.add_argument_group("ROS 2 input (--rosbag2, --ros2)"), Ros2Params)
     p.add_argument("--rate", type=parse_rate, default="recorded",
                    help="'recorded' (default: the frames' own timing), 'max' (as fast as the pipeline "
                         "accepts) or frames per second")
-    p.add_argument("--window", type=int, default=4, help="--rate max: frames in flight (default 4)")
+    p.add_argument("--window", type=positive_int, default=4, help="--rate max: frames in flight (default 4)")
     p.add_argument("--stall-timeout", type=float, default=30.0,
                    help="--rate max: send the next frame anyway after this many seconds without progress")
     p.add_argument("--camera", type=lambda c: check_chunk(c, "camera id"),

@@ -64,7 +64,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from common.params import param, positive_int
+from common.params import non_negative_int, param, positive_int
 from common.types import Frame, Segment
 from services.segmenter.cleanup import fill_small_holes, remove_flying_pixels
 from services.segmenter.geometry import (back_project, convex_components, depth_metres, pixel_adjacency,
@@ -183,7 +183,7 @@ class SegmenterParams:
                                                    "farther (median depth) than the median reading cut away "
                                                    "with the planes: the far end of the scene (a wall, far "
                                                    "furniture) of a camera looking down at a table.")
-    seed: int = param(0, help="Seed of the RANSAC plane search.")
+    seed: int = param(0, type=non_negative_int, help="Seed of the RANSAC plane search.")
 
 
 def _check_frame(frame: Frame) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from common.params import param, positive_int
+from common.params import non_negative_int, param, positive_int
 
 LOSSES = ("soft", "standard")       # see projection.soft_triplet_loss and triplet_loss
 INITS = ("pca", "random")           # see projection.new_projection
@@ -40,4 +40,4 @@ class TrainParams:
                    "a triplet whose negative lies closer to the anchor than its positive in the current Gamma is "
                    "left out of the step, as a likely false negative (a same-category sequence drawn from the "
                    "walk's complement: about 1 in K of them). The paper's rows always train without it")
-    seed: int = param(0, help="seeds initialisation and batch order")
+    seed: int = param(0, type=non_negative_int, help="seeds initialisation and batch order")

@@ -120,6 +120,29 @@ def test_categories_is_a_positive_int_or_auto():
     assert grapher.parse_args(["--categories", "4"]).categories == 4
 
 
+def _cli_parser() -> argparse.ArgumentParser:
+    from rws.cli import build_parser
+    return build_parser()
+
+
+@pytest.mark.parametrize("build, before", [
+    (lambda: _service_parser("segmenter"), []),
+    (lambda: _service_parser("grapher"), []),
+    (lambda: _service_parser("trainer"), []),
+    (lambda: _service_parser("recorder"), ["--synth", "turntable"]),
+    (_cli_parser, ["synth", "--out", "x.mcap"]),
+    (_cli_parser, ["demo"]),
+], ids=["segmenter", "grapher", "trainer", "recorder", "rws synth", "rws demo"])
+def test_a_negative_seed_is_refused_by_the_parser(build, before, capsys):
+    """numpy's default_rng and scikit-learn's random_state refuse negative seeds. Refused at the flag: the service
+    would otherwise start and then fail every frame (the segmenter's RANSAC) or every label refresh (the grapher)."""
+    parser = build()
+    assert parser.parse_args(before + ["--seed", "7"]).seed == 7
+    with pytest.raises(SystemExit):
+        parser.parse_args(before + ["--seed", "-1"])
+    assert "--seed: must be >= 0" in capsys.readouterr().err
+
+
 def test_the_generator_on_a_small_dataclass():
     @dataclasses.dataclass
     class Example:
