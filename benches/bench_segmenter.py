@@ -1,11 +1,13 @@
-"""Time ``segment_frame`` on synthetic tabletop frames (320x240, or ``--width``), single-threaded.
+"""Time ``segment_frame`` on synthetic tabletop frames (320x240, or ``--width``), on the segmenter's threads.
 
 Renders the test scenes of ``tests/scenes.py`` from several viewpoints, with
 and without depth noise, segments each frame ``--repeats`` times and prints
 the median and 90th percentile of wall-clock and CPU milliseconds per frame,
-plus the segmentation quality on those frames.
+plus the segmentation quality on those frames. The thread policy is the
+segmenter service's (one thread for numpy, OpenCV and open3d; ``--threads``
+overrides it), so CPU and wall time agree as they do in the service.
 
-    python benches/bench_segmenter.py [--repeats 5] [--width 640] [any SegmenterParams flag, e.g. --no-fill-depth-holes]
+    python benches/bench_segmenter.py [--repeats 5] [--width 640] [--threads 1] [any SegmenterParams flag, e.g. --no-fill-depth-holes]
 """
 from __future__ import annotations
 
@@ -18,9 +20,10 @@ import time
 
 import numpy as np
 
+from common.params import add_params, params_from_args, positive_int
+from common.threads import LIGHT, apply_thread_policy
 from common.types import Intrinsics
 from rws.testing import scenes
-from common.params import add_params, params_from_args
 from services.segmenter.quality import segmentation_quality
 from services.segmenter.segment import SegmenterParams, segment_frame
 
@@ -44,11 +47,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per frame")
     parser.add_argument("--width", type=int, default=320, help="frame width (px); the height is 3/4 of it")
+    parser.add_argument("--threads", type=positive_int, default=None,
+                        help="threads (default: the segmenter service's, one)")
     add_params(parser.add_argument_group("the segmenter (SegmenterParams)"), SegmenterParams)
     args = parser.parse_args()
     params = params_from_args(SegmenterParams, args)
 
-    frames = bench_frames(args.width)
+    frames = bench_frames(args.width)     # renders with open3d first, so the policy below reaches its pool too
+    threads = apply_thread_policy(LIGHT, args.threads)
     segment_frame(frames[0][0], params)  # warm-up: imports, open3d thread pool
     wall, cpu, predictions = [], [], []
     for frame, _ in frames:
@@ -60,7 +66,7 @@ def main() -> None:
         predictions.append(segments)
 
     h, w = frames[0][0].depth_mm.shape
-    print(f"{len(frames)} frames of {w}x{h}, {args.repeats} runs each, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}")
+    print(f"{len(frames)} frames of {w}x{h}, {args.repeats} runs each, {threads} thread(s)")
     for name, values in (("wall", wall), ("cpu", cpu)):
         ms = np.array(values) * 1000.0
         print(f"{name:4s} ms/frame: median {np.median(ms):6.1f}  p90 {np.percentile(ms, 90):6.1f}")
