@@ -13,7 +13,9 @@ Frames are lossy (plain publisher, CongestionControl.DROP): a camera must
 not stall because a consumer is slow; the segmenter and the tracker count
 what is lost. At ``--rate max`` the recorder paces itself on the tracker, so
 its frames use CongestionControl.BLOCK instead: a dropped frame would only
-stall the window until the stall timeout.
+stall the window until the stall timeout. ``--lossless`` asks for BLOCK at
+any rate: for replaying a file where every frame counts (a slow consumer
+then slows the replay down instead of losing frames).
 End-of-video markers are reliable, so the tracker closes a video's last
 sequences promptly instead of after its idle timeout.
 """
@@ -69,6 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="'recorded' (default: the frames' own timing), 'max' (as fast as the pipeline "
                         "accepts) or frames per second")
     p.add_argument("--window", type=positive_int, default=4, help="--rate max: frames in flight (default 4)")
+    p.add_argument("--lossless", action="store_true",
+                   help="frames wait for a congested network or a slow subscriber instead of being dropped, at "
+                        "any rate (for replaying a file where every frame counts; a live camera should stay lossy)")
     p.add_argument("--stall-timeout", type=float, default=30.0,
                    help="--rate max: send the next frame anyway after this many seconds without progress")
     p.add_argument("--camera", type=lambda c: check_chunk(c, "camera id"),
@@ -142,7 +147,8 @@ class Streamer:
             self.pacer.acknowledge(position)
 
     def _frames(self, camera: str):
-        return self.service.publisher("frames", self.keys.frame(camera), reliable=False, block=self.args.rate == "max")
+        return self.service.publisher("frames", self.keys.frame(camera), reliable=False,
+                                      block=self.args.rate == "max" or self.args.lossless)
 
     def wait_for_subscriber(self, camera: str) -> None:
         publisher = self._frames(camera)

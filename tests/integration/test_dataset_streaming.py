@@ -13,8 +13,8 @@ from rws.testing.live import Pipeline, wait_until
 def stream_and_capture(p: Pipeline, capture: str, *recorder_arguments: str) -> list:
     p.start("record", capture, "--key", f"{p.keys.namespace}/*/frame", service="record")
     p.wait_alive("record")
-    # a lossy stream: a moderate rate keeps a loaded machine from dropping frames the test counts
-    p.start("recorder", *recorder_arguments, "--rate", "50")
+    # --lossless: the test counts every frame, and a loaded machine would drop some of a lossy stream
+    p.start("recorder", *recorder_arguments, "--rate", "50", "--lossless")
     wait_until(lambda: "recorder" in dict(p.processes.exited()), 240, "the data set stream to end")
     assert dict(p.processes.exited())["recorder"] == 0, f"recorder failed; logs in {p.processes.log_dir}"
     p.processes.stop("record")
@@ -60,7 +60,8 @@ def test_rws_record_writes_a_rosbag2_bag_that_reads_back_frame_for_frame(pipelin
     bag = str(tmp_path / "desk.bag")
     pipeline.start("record", bag, "--rosbag2", service="record")   # every key: frames and the rest
     pipeline.wait_alive("record")
-    pipeline.start("recorder", "--dataset", "folder", "--root", root, "--camera", "desk-cam", "--rate", "50")
+    pipeline.start("recorder", "--dataset", "folder", "--root", root, "--camera", "desk-cam", "--rate", "50",
+                   "--lossless")
     wait_until(lambda: "recorder" in dict(pipeline.processes.exited()), 240, "the data set stream to end")
     pipeline.processes.stop("record")
     expected = [frame for frame, _ in open_dataset("folder", root).iter_frames()]

@@ -128,7 +128,8 @@ def test_the_recorder_streams_a_rosbag2_bag_of_real_core50_frames_frame_for_fram
     capture = str(tmp_path / "capture.mcap")
     p.start("record", capture, "--key", f"{p.keys.namespace}/*/frame", service="record")
     p.wait_alive("record")
-    p.start("recorder", "--rosbag2", bag, "--color-topic", msgs.COLOR_TOPIC, "--rate", "50")
+    p.start("recorder", "--rosbag2", bag, "--color-topic", msgs.COLOR_TOPIC, "--rate", "50",
+            "--lossless")   # every frame is compared, and a loaded machine would drop some of a lossy stream
     wait_until(lambda: "recorder" in dict(p.processes.exited()), 240, "the bag's stream to end")
     assert dict(p.processes.exited())["recorder"] == 0, f"recorder failed; logs in {p.processes.log_dir}"
     p.processes.stop("record")
