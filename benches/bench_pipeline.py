@@ -58,7 +58,7 @@ def first_frames(source: str, n: int, out: str) -> str:
     return out
 
 
-def stages_alone(recording: str, extractor_name: str, featurizer_threads: int) -> dict:
+def stages_alone(recording: str, extractor_name: str, featurizer_threads: int, precision: str) -> dict:
     """Frames per second of each per-frame stage run on its own, on the recording's frames."""
     from common.threads import COMPUTE, apply_thread_policy
     from services.featurizer.featurize import FeaturizerParams, extractor_from_params, featurize
@@ -72,7 +72,7 @@ def stages_alone(recording: str, extractor_name: str, featurizer_threads: int) -
     seg_s = time.perf_counter() - t0
     # the featurizer service's own defaults: its backend (the fastest installed) with --threads featurizer_threads
     apply_thread_policy(COMPUTE, featurizer_threads, uses_torch=True)
-    extractor = extractor_from_params(FeaturizerParams(extractor=extractor_name))
+    extractor = extractor_from_params(FeaturizerParams(extractor=extractor_name, precision=precision))
     featurize([(frames[0].color, s) for s in segments[0][:1]], extractor)   # warm-up, as the service's first frame
     t0 = time.perf_counter()
     features = [featurize([(f.color, s) for s in segs], extractor) if segs else np.zeros((0, extractor.dim), np.float32)
@@ -148,7 +148,8 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
         session, keys = open_client(endpoint, namespace, 120, deployment.config("client") if deployment else None)
         # as rws up: learning runs at a lower priority than the per-frame stages
         extra = {"segmenter": ["--workers", str(args.segmenter_workers)],
-                 "featurizer": ["--extractor", args.extractor, "--threads", str(args.featurizer_threads)],
+                 "featurizer": ["--extractor", args.extractor, "--threads", str(args.featurizer_threads),
+                                "--precision", args.featurizer_precision],
                  "grapher": ["--state-dir", os.path.join(folder, "grapher"), "--categories", str(categories),
                              "--nice", str(args.nice), "--seed", str(seed)],
                  "trainer": ["--state-dir", os.path.join(folder, "trainer"), "--nice", str(args.nice), "--seed", str(seed)]
@@ -248,11 +249,13 @@ def losses(result: dict) -> dict:
     }
 
 
-def offline_scores(recording: str, extractor_name: str, seeds: list[int]) -> dict:
+def offline_scores(recording: str, extractor_name: str, precision: str, seeds: list[int]) -> dict:
     from rws.evaluate import DEFAULT_METHOD, MethodParams, collect_masks, run_methods
-    from services.featurizer.extractors import make_extractor
+    from services.featurizer.featurize import FeaturizerParams, extractor_from_params
     torch.set_num_threads(2)
-    masks = collect_masks(iter_recording(recording), "auto", make_extractor(extractor_name))
+    # the live featurizer's extractor: its default backend, the same precision
+    extractor = extractor_from_params(FeaturizerParams(extractor=extractor_name, precision=precision))
+    masks = collect_masks(iter_recording(recording), "auto", extractor)
     k = len(np.unique(masks.category[masks.category >= 0]))
     scores, _, _ = run_methods(masks, len(read_info(recording).category_names) or k, seeds, MethodParams(),
                                methods=("kmeans", "rws-weighted", DEFAULT_METHOD))
@@ -268,6 +271,8 @@ def main() -> int:
     parser.add_argument("--featurizer-threads", type=int, default=1,
                         help="torch threads of the featurizer, alone and in the pipeline (default 1: with 2 on a "
                              "busy 2-core machine the CNN ran 10x slower, threads waiting for each other)")
+    parser.add_argument("--featurizer-precision", choices=["fp32", "bf16"], default="fp32",
+                        help="the featurizer's --precision (default fp32, its default)")
     parser.add_argument("--segmenter-workers", type=int, default=0,
                         help="the segmenter's --workers (default 0: its own default, one per CPU up to 2)")
     parser.add_argument("--trainer-epochs-per-batch", type=int, default=0,
@@ -288,10 +293,11 @@ def main() -> int:
     folder = tempfile.mkdtemp(prefix="rws-bench-")
     source = args.recording or default_recording("tabletop")
     recording = first_frames(source, args.frames, os.path.join(folder, "frames.mcap"))
-    print(f"{args.frames} frames of {source} -> {recording}; extractor {args.extractor}, "
+    print(f"{args.frames} frames of {source} -> {recording}; extractor {args.extractor} ({args.featurizer_precision}), "
           f"featurizer threads {args.featurizer_threads}, {os.cpu_count()} CPUs", flush=True)
 
-    alone = None if args.no_alone else stages_alone(recording, args.extractor, args.featurizer_threads)
+    alone = None if args.no_alone else stages_alone(recording, args.extractor, args.featurizer_threads,
+                                                    args.featurizer_precision)
     if alone:
         slowest = min(alone["fps"], key=alone["fps"].get)
         print(f"stages alone on {alone['frames']} frames ({alone['masks']} masks): "
@@ -345,7 +351,7 @@ def main() -> int:
         runs.append(run)
     report = {"frames": args.frames, "extractor": args.extractor, "alone": alone, "runs": runs}
     if args.offline:
-        offline = offline_scores(recording, args.extractor, args.seeds)
+        offline = offline_scores(recording, args.extractor, args.featurizer_precision, args.seeds)
         live_acc = [r["live"]["acc"] for r in runs]
         from rws.evaluate import DEFAULT_METHOD
         ours = offline[DEFAULT_METHOD]

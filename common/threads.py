@@ -148,13 +148,13 @@ def onnxruntime_session_options(threads: int | None = None):
     return options
 
 
-def openvino_config(threads: int | None = None) -> dict:
-    """OpenVINO CPU compile properties: ``threads`` threads, one stream, fp32, threads not pinned to cores.
+def openvino_config(threads: int | None = None, precision: str = "f32") -> dict:
+    """OpenVINO CPU compile properties: ``threads`` threads, one stream, ``precision``, threads not pinned to cores.
 
     Pinning would tie each thread to one core, which is what a shared CPU
-    cannot promise; the precision hint keeps fp32 (OpenVINO's default on a
-    CPU with bf16 support is bf16, which changes the features).
+    cannot promise; the precision hint is explicit because OpenVINO's default
+    on a CPU with bf16 support is bf16, which changes the features.
     """
     return {"INFERENCE_NUM_THREADS": threads_for(COMPUTE, threads if threads is not None else intra_op_threads()),
-            "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32",
+            "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": precision,
             "ENABLE_CPU_PINNING": False}

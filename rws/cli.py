@@ -85,7 +85,7 @@ def add_eval_parser(sub) -> None:
     add_params(p, LiveTrackParams, only=["min_sequence_length", "join_touching"])
     p.add_argument("--json", help="write all numbers to this JSON file")
     p.add_argument("--report", help="write report.md and PNG pictures into this folder")
-    add_params(p, FeaturizerParams, only=["extractor", "backend"])
+    add_params(p, FeaturizerParams, only=["extractor", "backend", "precision"])
     p.add_argument("--cache-dir", default=DEFAULT_CACHE, help="where extracted features (and, in its models/, "
                    "the CNN exported for --backend onnxruntime or openvino) are cached")
     p.add_argument("--no-cache", action="store_true", help="always extract features again")
@@ -133,7 +133,7 @@ def _eval_options(args):
                        extractor=args.extractor, methods=methods, min_sequence_length=args.min_sequence_length,
                        join_touching=args.join_touching,
                        cache_dir=None if args.no_cache else args.cache_dir, progress=not args.quiet,
-                       backend=args.backend, model_cache_dir=os.path.join(args.cache_dir, "models"),
+                       backend=args.backend, precision=args.precision, model_cache_dir=os.path.join(args.cache_dir, "models"),
                        dask_scheduler=args.dask_scheduler, dask_workers=args.dask_workers)
 
 

@@ -36,16 +36,18 @@ WORKER_THREADS = 1   # intra-op threads of the CNN on a worker: Dask runs one ta
 
 
 @lru_cache(maxsize=4)
-def _worker_extractor(extractor: str, backend: str, model_cache_dir: str | None):
+def _worker_extractor(extractor: str, backend: str, precision: str, model_cache_dir: str | None):
     """The extractor of one worker process, built at its first batch and kept."""
     from common.threads import COMPUTE, apply_thread_policy
     apply_thread_policy(COMPUTE, WORKER_THREADS, uses_torch=True)
-    return extractor_from_params(FeaturizerParams(extractor=extractor, backend=backend), model_cache_dir)
+    return extractor_from_params(FeaturizerParams(extractor=extractor, backend=backend, precision=precision),
+                                 model_cache_dir)
 
 
-def extract_on_worker(extractor: str, backend: str, model_cache_dir: str | None, crops: list) -> np.ndarray:
+def extract_on_worker(extractor: str, backend: str, precision: str, model_cache_dir: str | None,
+                      crops: list) -> np.ndarray:
     """One batch's features, on a Dask worker (a module-level function, so workers import it by name)."""
-    return _worker_extractor(extractor, backend, model_cache_dir).extract(crops)
+    return _worker_extractor(extractor, backend, precision, model_cache_dir).extract(crops)
 
 
 class DaskExtractor:
@@ -62,7 +64,7 @@ class DaskExtractor:
         self.name, self.dim, self.config = local.name, local.dim, getattr(local, "config", {})
         # the backend this machine resolved, not "auto": a worker with another runtime installed would
         # otherwise pick it and compute (slightly) different features
-        self._task = (params.extractor, getattr(local, "backend", params.backend), model_cache_dir)
+        self._task = (params.extractor, getattr(local, "backend", params.backend), params.precision, model_cache_dir)
 
     def submit(self, crops: list):
         """A future of the features of ``crops`` (an (n, dim) float32 array once done)."""

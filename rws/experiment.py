@@ -69,6 +69,7 @@ class EvalOptions:
     cache_dir: str | None = None
     progress: bool = True
     backend: str = "auto"                   # the CNN's inference backend (FeaturizerParams.backend)
+    precision: str = "fp32"                 # its arithmetic (FeaturizerParams.precision)
     model_cache_dir: str | None = None      # where its ONNX export is cached (default ~/.cache/rws/models)
     dask_scheduler: str | None = None       # featurize on this Dask cluster's workers (rws.distributed)
     dask_workers: int | None = None         # or on a local Dask cluster of this many worker processes
@@ -96,7 +97,7 @@ def _labels_by_sequence(masks: MaskSet, labels: np.ndarray) -> dict:
 def evaluate_source(source: Source, options: EvalOptions, json_path: str | None = None,
                     report_dir: str | None = None) -> dict:
     """Run every segmentation mode and method; write the JSON and the report if asked."""
-    params = FeaturizerParams(extractor=options.extractor, backend=options.backend)
+    params = FeaturizerParams(extractor=options.extractor, backend=options.backend, precision=options.precision)
     if options.dask_scheduler is None and options.dask_workers is None:
         extractor = extractor_from_params(params, options.model_cache_dir)
         return _evaluate(source, options, extractor, "this process", json_path, report_dir)

@@ -325,7 +325,7 @@ def add_up_parser(sub) -> None:
     from common.params import add_params, parse_categories
     from services.featurizer.featurize import FeaturizerParams
     from services.grapher.params import GraphParams
-    add_params(p, FeaturizerParams, only=["extractor", "backend"])
+    add_params(p, FeaturizerParams, only=["extractor", "backend", "precision"])
     p.add_argument("--categories", type=parse_categories,
                    help="K: a positive integer, or 'auto' to let the grapher estimate it (default: the "
                         "recording's number of categories where it names them, else auto; rws eval's rule)")
@@ -479,7 +479,8 @@ def cmd_up(args) -> int:
                                                               "--listen", endpoint, "--no-multicast-scouting",
                                                               "--namespace", args.namespace])
         for name in PIPELINE:
-            extra = {"featurizer": ["--extractor", args.extractor, "--backend", args.backend],
+            extra = {"featurizer": ["--extractor", args.extractor, "--backend", args.backend,
+                                    "--precision", args.precision],
                      "grapher": ["--state-dir", os.path.join(state, "grapher"), "--categories", str(categories),
                                  "--nice", "10", *to_argv(params_from_args(GraphParams, args))],
                      "trainer": ["--state-dir", os.path.join(state, "trainer"), "--nice", "10"]}.get(name, [])

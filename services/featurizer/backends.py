@@ -1,4 +1,5 @@
-"""Inference backends of the Lite0 network: eager torch, ONNX Runtime, OpenVINO (fp32 on the CPU).
+"""Inference backends of the Lite0 network: eager torch, ONNX Runtime, OpenVINO (fp32 on the CPU; OpenVINO
+also bf16, where the CPU computes it natively).
 
 The ONNX model is exported from our own torch model (:func:`backbone.build_lite0`,
 the packaged weights) with ``torch.onnx.export`` at first use and cached on
@@ -42,6 +43,11 @@ SPEED_ORDER = (OPENVINO, ONNXRUNTIME, TORCH)     # fastest first, as measured
 EXPORT_VERSION = 1
 OPSET = 17
 MODEL_NAME = "efficientnet-lite0"
+
+
+FP32, BF16 = "fp32", "bf16"
+PRECISIONS = (FP32, BF16)
+_OPENVINO_PRECISION = {FP32: "f32", BF16: "bf16"}
 
 
 def backend_choices() -> list[str]:
@@ -169,17 +175,41 @@ class OnnxRuntimeRunner:
         return self.session.run(["logits" if head else "features"], {"x": x})[0]
 
 
+def native_bf16() -> bool:
+    """Whether OpenVINO's CPU device computes bf16 natively here (AVX-512 BF16 or AMX)."""
+    import openvino
+    return "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+def check_precision(precision: str, backend: str) -> str:
+    """``precision`` if this backend and CPU can run it; raises ValueError naming what is missing.
+
+    bf16 runs on OpenVINO only, and only where the CPU computes it natively:
+    elsewhere OpenVINO would run fp32 under the bf16 name, or emulate it slowly.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; choose one of {list(PRECISIONS)}")
+    if precision == BF16:
+        if backend != OPENVINO:
+            raise ValueError(f"precision bf16 needs the openvino backend, not {backend!r}")
+        if not native_bf16():
+            raise ValueError("precision bf16 needs a CPU that computes bf16 natively (AVX-512 BF16 or AMX); "
+                             "OpenVINO lists no BF16 among this CPU's capabilities")
+    return precision
+
+
 class OpenVinoRunner:
-    """OpenVINO CPU model, fp32: compiled for a batch of exactly ``batch_size`` and for any other size.
+    """OpenVINO CPU model, fp32 or bf16: compiled for a batch of exactly ``batch_size`` and for any other size.
 
     The fixed-shape model is about 8% faster on full batches; the dynamic one
     takes the remainders (and the live featurizer's few masks a frame).
     """
 
-    def __init__(self, path: str, num_threads: int | None, batch_size: int, input_size: int):
+    def __init__(self, path: str, num_threads: int | None, batch_size: int, input_size: int,
+                 precision: str = FP32):
         import openvino
         core = openvino.Core()
-        config = threads.openvino_config(num_threads)
+        config = threads.openvino_config(num_threads, _OPENVINO_PRECISION[precision])
         self.batch_size = batch_size
         self.dynamic = core.compile_model(core.read_model(path), "CPU", config)
         fixed = core.read_model(path)

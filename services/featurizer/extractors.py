@@ -81,6 +81,9 @@ class EfficientNetLite0Extractor(FeatureExtractor):
         or "auto": the fastest installed. The resolved name is ``self.backend``.
     model_cache_dir : where the ONNX export is cached (default
         ``~/.cache/rws/models``); unused by torch.
+    precision : "fp32", or "bf16" on the openvino backend where the CPU
+        computes bf16 natively (about twice as fast; features within cosine
+        0.94 of fp32's, see FeaturizerParams.precision).
     """
 
     name = "efficientnet-lite0"
@@ -88,10 +91,11 @@ class EfficientNetLite0Extractor(FeatureExtractor):
 
     def __init__(self, input_size: int = 160, batch_size: int = 64, num_threads: int | None = None,
                  channels_last: bool = True, weights_path: str | None = None, backend: str = "torch",
-                 model_cache_dir: str | None = None):
+                 model_cache_dir: str | None = None, precision: str = "fp32"):
         from services.featurizer import backbone, backends
         assert backbone.FEATURE_DIM == self.dim
         self.backend = backends.resolve_backend(backend)
+        self.precision = backends.check_precision(precision, self.backend)
         if int(input_size) != input_size or input_size < 32:
             raise ValueError(f"input_size must be an integer >= 32, got {input_size!r}")
         if int(batch_size) != batch_size or batch_size < 1:
@@ -107,7 +111,8 @@ class EfficientNetLite0Extractor(FeatureExtractor):
             path, self.exported = backends.ensure_onnx(self.input_size, weights_path, model_cache_dir)
             self.model_path = path
             self._runner = (backends.OnnxRuntimeRunner(path, num_threads) if self.backend == backends.ONNXRUNTIME
-                            else backends.OpenVinoRunner(path, num_threads, self.batch_size, self.input_size))
+                            else backends.OpenVinoRunner(path, num_threads, self.batch_size, self.input_size,
+                                                         self.precision))
             return
         import torch
         self.model = backbone.build_lite0(weights_path)
@@ -117,8 +122,9 @@ class EfficientNetLite0Extractor(FeatureExtractor):
     @property
     def config(self) -> dict:
         """What the feature cache keys on beyond the name: the backend, where it is not torch (whose
-        features were cached before backends existed)."""
-        return {} if self.backend == "torch" else {"backend": self.backend}
+        features were cached before backends existed), and the precision, where it is not fp32."""
+        config = {} if self.backend == "torch" else {"backend": self.backend}
+        return config if self.precision == "fp32" else {**config, "precision": self.precision}
 
     def _to_array(self, crops: Sequence[np.ndarray]) -> np.ndarray:
         """The batch as (n, 3, s, s) float32, exactly as :meth:`_to_tensor` makes it, without torch."""

@@ -14,7 +14,7 @@ from tqdm import tqdm
 from common.params import param
 from common.types import Frame, Segment
 from services.featurizer.crops import crop_segment
-from services.featurizer.backends import AUTO, backend_choices
+from services.featurizer.backends import AUTO, FP32, PRECISIONS, backend_choices
 from services.featurizer.extractors import EXTRACTORS, EfficientNetLite0Extractor, FeatureExtractor, extractor_names, make_extractor
 
 
@@ -30,12 +30,18 @@ class FeaturizerParams:
                          help="how the CNN runs: eager torch, or the same network and weights exported to ONNX "
                               "(cached beside the feature cache) and run, fp32, by onnxruntime or openvino; auto: "
                               "the fastest installed (openvino, onnxruntime, torch)")
+    precision: str = param(FP32, choices=PRECISIONS,
+                           help="the CNN's arithmetic: fp32, or bf16 on the openvino backend where the CPU computes "
+                                "it natively (AVX-512 BF16, AMX): about twice the crops per second, features within "
+                                "cosine 0.94 of fp32's, and category ACC moved by up to 1.2 points on the turntable "
+                                "benchmark (README), so fp32 stays the default")
 
 
 def extractor_from_params(params: FeaturizerParams, model_cache_dir: str | None = None) -> FeatureExtractor:
     """The extractor ``params`` name, on ``params.backend`` where the extractor runs a network."""
     if issubclass(EXTRACTORS.get(params.extractor, FeatureExtractor), EfficientNetLite0Extractor):
-        return make_extractor(params.extractor, backend=params.backend, model_cache_dir=model_cache_dir)
+        return make_extractor(params.extractor, backend=params.backend, model_cache_dir=model_cache_dir,
+                              precision=params.precision)
     return make_extractor(params.extractor)
 
 

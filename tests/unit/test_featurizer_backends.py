@@ -113,6 +113,34 @@ def test_export_is_cached_reused_and_rebuilt_when_corrupt(crops, torch_features,
     assert exported and other != path
 
 
+def native_bf16() -> bool:
+    return backends.installed(backends.OPENVINO) and backends.native_bf16()
+
+
+@pytest.mark.skipif(not native_bf16(), reason="bf16 needs openvino and a CPU that computes bf16 natively")
+def test_bf16_runs_in_bf16_and_stays_near_fp32(crops, torch_features, model_cache):
+    extractor = EfficientNetLite0Extractor(batch_size=BATCH, num_threads=1, backend="openvino",
+                                           model_cache_dir=model_cache, precision="bf16")
+    assert extractor.precision == "bf16"
+    assert extractor.config == {"backend": "openvino", "precision": "bf16"}     # a feature cache of its own
+    max_diff, min_cosine = agreement(extractor.extract(crops), torch_features)
+    # bf16 keeps 8 bits of mantissa: far from fp32's 1e-4 (so it did run in bf16), yet every crop's vector
+    # points the same way (measured on these crops: max abs diff 0.73, cosine >= 0.9907)
+    assert max_diff > 1e-2 and min_cosine >= 0.98, (max_diff, min_cosine)
+
+
+def test_bf16_is_refused_where_it_cannot_run(monkeypatch):
+    with pytest.raises(ValueError, match="needs the openvino backend"):
+        EfficientNetLite0Extractor(backend="torch", precision="bf16")
+    with pytest.raises(ValueError, match="unknown precision"):
+        backends.check_precision("fp16", "openvino")
+    monkeypatch.setattr(backends, "native_bf16", lambda: False)
+    with pytest.raises(ValueError, match="natively"):
+        backends.check_precision("bf16", "openvino")
+    assert backends.check_precision("fp32", "torch") == "fp32"
+    assert FeaturizerParams().precision == "fp32"
+
+
 def test_auto_is_the_fastest_installed_and_unknown_names_fail():
     expected = next(b for b in backends.SPEED_ORDER if backends.installed(b))
     assert backends.resolve_backend("auto") == expected
