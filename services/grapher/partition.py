@@ -42,8 +42,13 @@ share (adjusted Rand index). A real category structure is reproduced by
 independent subsamples, and splitting a category (K too large) is arbitrary
 and changes from subsample to subsample; merging two similar categories (K
 too small) is often as reproducible as keeping them apart, since the same two
-merge every time. So the K returned is the largest whose mean ARI is within
-one standard error (over the subsample pairs) of the highest mean ARI. It runs on the sequence descriptors of
+merge every time. Each candidate's ARIs are first averaged with those of its
+neighbours K - 1 and K + 1 (weights 1, 2, 1, pair by pair): the curve is flat
+and noisy near the true K, and a single K that stands out (two similar
+categories merged the same way every time, or a lucky split) is then no
+longer chosen over a broad stable range. The K returned is the largest whose
+smoothed mean is within half a standard error (over the subsample pairs) of
+the highest. It runs on the sequence descriptors of
 the generic features Phi, not of the trained Gamma: Gamma is trained to
 pull the views of one object together, so in Gamma space single instances
 become tight, stable clusters and every stability or eigengap criterion
@@ -73,6 +78,9 @@ DESCRIPTOR_BLOCK = 1 << 16       # masks per block in sequence_descriptors (memo
 # 2 x n_pairs x 18 k-means runs then costs the same at 100,000 sequences as at 1,000; the README's data sets
 # (150-550 sequences) are far below, so their estimates are unchanged
 STABILITY_MAX_SEQUENCES = 1000
+# most_stable_count: the largest K within this many standard errors of the most stable (smoothed) K; 0.5 against
+# 1.0 (and against no smoothing) on seven development sets, the README's "Finding K" has the figures
+STABILITY_MARGIN = 0.5
 # LOBPCG on the sparse normalised affinity: residual tolerance (1e-6 stalled near 1e-6 on the bench's mixture)
 # and iterations (a few dozen sufficed; an unconverged result is returned with scipy's warning)
 EIGEN_TOL = 1e-5
@@ -239,19 +247,26 @@ def stability_runs(descriptors: np.ndarray, n_categories: int, seed: int = 0, n_
     return np.array(scores)
 
 
-def most_stable_count(runs: dict[int, np.ndarray]) -> int:
-    """K from each candidate's per-pair ARIs: the largest K whose mean stability is within one standard error
-    (of the most stable K's mean) of the best.
+def most_stable_count(runs: dict[int, np.ndarray], margin: float = STABILITY_MARGIN) -> int:
+    """K from each candidate's per-pair ARIs (the same subsample pairs for every K).
 
-    Merging two similar categories is reproducible, so it is stable too, while splitting one is not: among
-    candidates whose stabilities the subsamples cannot tell apart, the largest is the one that merges
-    nothing (on the given-mask turntable 8, 9 and 10 were within 0.01-0.03 of each other and the maximum
-    picked 8 on three seeds of five)."""
-    means = {k: float(np.mean(v)) for k, v in runs.items()}
-    best = max(means, key=lambda k: (means[k], -k))
-    spread = np.asarray(runs[best], dtype=np.float64)
+    Each candidate's ARIs are averaged pair by pair with its neighbours' (K - 1 and K + 1 where they are
+    candidates; weights 1, 2, 1, renormalised at the ends of the range). Returns the largest K whose smoothed
+    mean is within ``margin`` standard errors (of the most stable K's smoothed ARIs) of the highest. Merging
+    two similar categories is as reproducible as keeping them apart, splitting one is not: among candidates
+    the subsamples cannot tell apart, the largest merges nothing. The smoothing keeps one K that stands out
+    of a flat, noisy curve from winning alone (see the module docstring)."""
+    counts = sorted(runs)
+    smoothed = {}
+    for k in counts:
+        weighted = [(w, np.asarray(runs[j], dtype=np.float64)) for j, w in ((k - 1, 1.0), (k, 2.0), (k + 1, 1.0))
+                    if j in runs]
+        smoothed[k] = sum(w * r for w, r in weighted) / sum(w for w, _ in weighted)
+    means = {k: float(np.mean(v)) for k, v in smoothed.items()}
+    best = max(counts, key=lambda k: (means[k], -k))
+    spread = smoothed[best]
     error = float(spread.std(ddof=1) / np.sqrt(len(spread))) if len(spread) > 1 else 0.0
-    return int(max(k for k, m in means.items() if m >= means[best] - error))
+    return int(max(k for k in counts if means[k] >= means[best] - margin * error))
 
 
 def estimate_categories(features: np.ndarray, sequence_index: np.ndarray, seed: int = 0,
@@ -265,8 +280,8 @@ def estimate_categories(features: np.ndarray, sequence_index: np.ndarray, seed: 
     ``pca_dim`` principal axes (an exact rotation when n_sequences <= pca_dim;
     it only makes the many k-means runs cheap) and
     K = the largest candidate in [min_categories, max_categories] whose
-    :func:`clustering_stability` is within one standard error of the highest
-    (:func:`most_stable_count`), each from
+    :func:`clustering_stability`, smoothed over neighbouring K, is within half
+    a standard error of the highest (:func:`most_stable_count`), each from
     ``n_pairs`` = 20 subsample pairs (10 left the curve noisy enough to jump
     to 18 on fruits360 for one seed). max_categories defaults to
     min(20, n_sequences // 6) (at least 2): a category should hold at least

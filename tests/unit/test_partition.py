@@ -149,12 +149,25 @@ def test_label_masks_is_one_seam_for_both_labellings():
         label_masks(feats, seq, 3, method="dbscan")
 
 
-def test_the_largest_count_within_one_standard_error_of_the_most_stable_is_chosen():
-    # K=3: mean 0.85, standard error std([.9, .9, .8, .8], ddof=1) / 2 = 0.0289, so anything >= 0.8211 ties
-    runs = {3: np.array([0.9, 0.9, 0.8, 0.8]), 4: np.array([0.83, 0.83, 0.83, 0.83]),
-            5: np.array([0.82, 0.82, 0.82, 0.82]), 6: np.array([0.5, 0.5, 0.5, 0.5])}
+def test_a_lone_stable_count_loses_to_a_broad_stable_range():
+    # constant ARIs: no standard error. Smoothed with weights 1, 2, 1 (2, 1 and 1, 2 at the ends):
+    # 3: (2 * .5 + .95) / 3 = .65, 4: (.5 + 1.9 + .6) / 4 = .75, 5: (.95 + 1.2 + .85) / 4 = .75,
+    # 6: (.6 + 1.7 + .85) / 4 = .7875, 7: (.85 + 1.7 + .85) / 4 = .85, 8: (.85 + 1.7 + .5) / 4 = .7625, 9: .6167
+    stability = {3: .5, 4: .95, 5: .6, 6: .85, 7: .85, 8: .85, 9: .5}
+    runs = {k: np.full(4, v) for k, v in stability.items()}
+    assert max(stability, key=stability.get) == 4        # the raw maximum
+    assert most_stable_count(runs) == 7
+
+
+def test_the_largest_count_within_half_a_standard_error_of_the_most_stable_is_chosen():
+    # 3 and 4 share a = [.9, .9, .7, .7]; 5 is b everywhere. Smoothed means: 3: mean(a) = .8 (the best),
+    # 4: (3 * .8 + b) / 4, 5: (.8 + 2b) / 3. The best's smoothed ARIs are a: std(ddof=1) = sqrt(.04 / 3),
+    # standard error .057735, so half of it puts the bar at .8 - .028868 = .771132
+    a = np.array([.9, .9, .7, .7])
+    runs = {3: a, 4: a, 5: np.full(4, .75)}      # 4: .7875 clears the bar, 5: .76667 does not
     assert most_stable_count(runs) == 4
-    runs[5] = runs[5] + 0.002   # now 0.822: inside one standard error
+    assert most_stable_count(runs, margin=1.0) == 5      # the bar at .742265
+    runs[5] = np.full(4, .76)                    # 5: .77333 now clears it (and 4, .79, is still below 3)
     assert most_stable_count(runs) == 5
-    # a perfectly stable best has no error: only equally perfect candidates tie, and the largest of them wins
-    assert most_stable_count({3: np.ones(4), 4: np.ones(4), 5: np.full(4, 0.99)}) == 4
+    # perfectly stable candidates have no error: the largest of those the smoothing leaves perfect wins
+    assert most_stable_count({3: np.ones(4), 4: np.ones(4), 5: np.ones(4), 6: np.full(4, .5)}) == 4
