@@ -5,7 +5,7 @@ rws eval stores the masks and features it collected as ``masks-<key>.npz`` in it
 file, for the methods and seeds asked, with rws eval's method flags. Prints ACC / ARI / NMI per method, the
 seconds of one run, and the K estimated per seed with --categories auto. Run:
     python benches/bench_methods.py MASKS.npz [--methods kmeans,rws-sequence-spectral] [--seeds 5]
-        [--categories 10|auto] [--json OUT] [rws eval's method flags, e.g. --partial-track-share 0]
+        [--first-seed 0] [--categories 10|auto] [--json OUT] [rws eval's method flags, e.g. --partial-track-share 0]
 """
 from __future__ import annotations
 
@@ -25,7 +25,9 @@ def main() -> None:
     parser.add_argument("masks", help="a masks-<key>.npz of rws eval's feature cache")
     parser.add_argument("--methods", default=f"kmeans,{DEFAULT_METHOD}",
                         help=f"comma-separated, from: {', '.join(METHODS)}; 'all' for every one")
-    parser.add_argument("--seeds", type=positive_int, default=5, help="seeds 0 .. N-1")
+    parser.add_argument("--seeds", type=positive_int, default=5, help="N seeds: FIRST .. FIRST+N-1")
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="FIRST (0); runs of more seeds can be split over processes this way")
     parser.add_argument("--categories", type=parse_categories, default="auto",
                         help="K, or 'auto' to estimate it per seed as rws eval --categories auto does")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch and BLAS threads")
@@ -38,12 +40,13 @@ def main() -> None:
     if unknown:
         parser.error(f"unknown methods {', '.join(unknown)}; choose from {', '.join(METHODS)}")
     masks = MaskSet.load(args.masks)
+    seeds = range(args.first_seed, args.first_seed + args.seeds)
     timings: dict = {}
     estimated: list = []
     skipped: dict = {}
-    scores, _, _ = run_methods(masks, args.categories, range(args.seeds), method_params_from_args(args), methods,
+    scores, _, _ = run_methods(masks, args.categories, seeds, method_params_from_args(args), methods,
                                timings=timings, estimated=estimated, skipped=skipped)
-    print(f"{args.masks}: {len(masks.features)} masks, {len(masks.sequence_ids)} sequences, seeds 0-{args.seeds - 1}"
+    print(f"{args.masks}: {len(masks.features)} masks, {len(masks.sequence_ids)} sequences, seeds {seeds[0]}-{seeds[-1]}"
           + (f", K estimated {estimated}" if estimated else f", K = {args.categories}"))
     for method in methods:
         if method in skipped:
