@@ -1,5 +1,5 @@
 """Inference backends of the Lite0 network: eager torch, ONNX Runtime, OpenVINO (fp32 on the CPU; OpenVINO
-also bf16, where the CPU computes it natively).
+also bf16, where the CPU computes it natively, with the first block kept nearly exact).
 
 The ONNX model is exported from our own torch model (:func:`backbone.build_lite0`,
 the packaged weights) with ``torch.onnx.export`` at first use and cached on
@@ -110,6 +110,16 @@ def _atomic_write(path: str, write) -> None:
             os.unlink(tmp)
 
 
+def _write_sidecar(path: str, meta: dict) -> None:
+    """``path``.json: ``meta`` and the model file's SHA-256, which :func:`_valid` checks at every load."""
+    meta = {**meta, "sha256": file_sha256(path)}
+
+    def write(tmp: str) -> None:
+        with open(tmp, "w") as f:
+            json.dump(meta, f, indent=1)
+    _atomic_write(path + ".json", write)
+
+
 def export_onnx(model, input_size: int, path: str) -> None:
     """Write ``model`` (timm Lite0) as ONNX: input "x" (n, 3, s, s) float32; outputs "features" (n, 1280), "logits"."""
     import torch
@@ -152,14 +162,83 @@ def ensure_onnx(input_size: int, weights_path: str | None = None, cache_dir: str
     if model is None:
         model = backbone.build_lite0(weights)
     _atomic_write(path, lambda tmp: export_onnx(model, input_size, tmp))
-    meta = {"model": MODEL_NAME, "weights_sha256": weights_sha, "input_size": int(input_size),
-            "export_version": EXPORT_VERSION, "opset": OPSET, "sha256": file_sha256(path)}
-
-    def write_meta(tmp: str) -> None:
-        with open(tmp, "w") as f:
-            json.dump(meta, f, indent=1)
-    _atomic_write(path + ".json", write_meta)
+    _write_sidecar(path, {"model": MODEL_NAME, "weights_sha256": weights_sha, "input_size": int(input_size),
+                          "export_version": EXPORT_VERSION, "opset": OPSET})
     log.info("exported %s", path)
+    return path, True
+
+
+# bf16 keeps 8 bits of mantissa. Some of the first block's depthwise filters (BN folded in) have weights of up
+# to ±18 that sum to nearly 0 (edge filters), so their rounding does not cancel. Measured on 640 turntable
+# crops (features' cosine to fp32, worst / median): all bf16 0.971 / 0.9958; that block alone in fp32 0.998 /
+# 0.9994; any later part in fp32 instead, no better than all bf16. Its convolutions therefore run as two,
+# summed: the weights rounded to bf16, and the remainder (itself rounded, so each weight is kept to about
+# 2^-17 of itself): 0.9954 / 0.9994, in one compiled model, at plain bf16's speed within the noise.
+BF16_SPLIT_PREFIX = "/blocks/blocks.0/"
+BF16_SPLIT_VERSION = 1
+
+
+def round_to_bf16(a: np.ndarray) -> np.ndarray:
+    """float32 ``a`` rounded to the nearest bfloat16 (ties to even), as float32."""
+    bits = np.ascontiguousarray(a, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    bits = (bits + 0x7FFF + ((bits >> 16) & 1)) & 0xFFFF0000
+    return bits.astype(np.uint32).view(np.float32).reshape(np.shape(a))
+
+
+def split_convolutions(model, name_prefix: str) -> int:
+    """Replace every Conv node of ONNX ``model`` whose name starts with ``name_prefix`` by two convolutions
+    of the same input, summed: one with the weights rounded to bf16 (and the bias), one with the remainder.
+    Returns how many were split; the model computes the same function."""
+    from onnx import helper, numpy_helper
+    weights = {w.name: w for w in model.graph.initializer}
+    nodes, split = [], 0
+    for node in model.graph.node:
+        if node.op_type != "Conv" or not node.name.startswith(name_prefix) or node.input[1] not in weights:
+            nodes.append(node)
+            continue
+        w = numpy_helper.to_array(weights[node.input[1]])
+        high, low = round_to_bf16(w), w - round_to_bf16(w)
+        out = node.output[0]
+        names = {part: f"{node.input[1]}.bf16_{part}" for part in ("high", "low")}
+        model.graph.initializer.extend([numpy_helper.from_array(high, names["high"]),
+                                        numpy_helper.from_array(low.astype(np.float32), names["low"])])
+        for part, inputs in (("high", [node.input[0], names["high"], *node.input[2:]]),
+                             ("low", [node.input[0], names["low"]])):
+            conv = helper.make_node("Conv", inputs, [f"{out}.{part}"], name=f"{node.name}.{part}")
+            conv.attribute.extend(node.attribute)
+            nodes.append(conv)
+        nodes.append(helper.make_node("Add", [f"{out}.high", f"{out}.low"], [out], name=f"{node.name}.sum"))
+        split += 1
+    del model.graph.node[:]
+    model.graph.node.extend(nodes)
+    used = {name for node in nodes for name in node.input}
+    kept = [w for w in model.graph.initializer if w.name in used]
+    del model.graph.initializer[:]
+    model.graph.initializer.extend(kept)
+    return split
+
+
+def ensure_bf16_onnx(input_size: int, weights_path: str | None = None, cache_dir: str | None = None,
+                     model=None) -> tuple[str, bool]:
+    """The cached model for bf16 (:func:`ensure_onnx`'s, with the first block's convolutions split by
+    :func:`split_convolutions`), derived first if missing, corrupt or from another export. Returns
+    (path, whether it was written now)."""
+    import onnx
+    source, exported = ensure_onnx(input_size, weights_path, cache_dir, model)
+    path = source[:-len(".onnx")] + f"-bf16split{BF16_SPLIT_VERSION}.onnx"
+    source_sha = file_sha256(source)
+    if not exported and os.path.exists(path) and _valid(path):
+        with open(path + ".json") as f:
+            if json.load(f).get("source_sha256") == source_sha:
+                return path, False
+    graph = onnx.load(source)
+    if split_convolutions(graph, BF16_SPLIT_PREFIX) == 0:
+        raise RuntimeError(f"no convolution named {BF16_SPLIT_PREFIX}* in {source}: the export's node names "
+                           "changed, so the bf16 model cannot keep its first block exact")
+    _atomic_write(path, lambda tmp: onnx.save(graph, tmp))
+    _write_sidecar(path, {"model": MODEL_NAME, "input_size": int(input_size), "export_version": EXPORT_VERSION,
+                          "bf16_split_version": BF16_SPLIT_VERSION, "source_sha256": source_sha})
+    log.info("wrote %s", path)
     return path, True
 
 

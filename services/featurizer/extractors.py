@@ -82,8 +82,9 @@ class EfficientNetLite0Extractor(FeatureExtractor):
     model_cache_dir : where the ONNX export is cached (default
         ``~/.cache/rws/models``); unused by torch.
     precision : "fp32", or "bf16" on the openvino backend where the CPU
-        computes bf16 natively (about twice as fast; features within cosine
-        0.94 of fp32's, see FeaturizerParams.precision).
+        computes bf16 natively (about twice as fast; the first block kept
+        nearly exact, see backends.split_convolutions; features within cosine
+        0.995 of fp32's, see FeaturizerParams.precision).
     """
 
     name = "efficientnet-lite0"
@@ -108,7 +109,8 @@ class EfficientNetLite0Extractor(FeatureExtractor):
         self.channels_last = bool(channels_last)
         self.exported = False       # whether this construction exported the ONNX model (not read from the cache)
         if self.backend != backends.TORCH:
-            path, self.exported = backends.ensure_onnx(self.input_size, weights_path, model_cache_dir)
+            ensure = backends.ensure_bf16_onnx if self.precision == backends.BF16 else backends.ensure_onnx
+            path, self.exported = ensure(self.input_size, weights_path, model_cache_dir)
             self.model_path = path
             self._runner = (backends.OnnxRuntimeRunner(path, num_threads) if self.backend == backends.ONNXRUNTIME
                             else backends.OpenVinoRunner(path, num_threads, self.batch_size, self.input_size,
@@ -122,9 +124,13 @@ class EfficientNetLite0Extractor(FeatureExtractor):
     @property
     def config(self) -> dict:
         """What the feature cache keys on beyond the name: the backend, where it is not torch (whose
-        features were cached before backends existed), and the precision, where it is not fp32."""
+        features were cached before backends existed), and the precision, where it is not fp32 (with the
+        version of the bf16 model's split first block, which changed its features)."""
         config = {} if self.backend == "torch" else {"backend": self.backend}
-        return config if self.precision == "fp32" else {**config, "precision": self.precision}
+        if self.precision == "fp32":
+            return config
+        from services.featurizer import backends
+        return {**config, "precision": self.precision, "bf16_split": backends.BF16_SPLIT_VERSION}
 
     def _to_array(self, crops: Sequence[np.ndarray]) -> np.ndarray:
         """The batch as (n, 3, s, s) float32, exactly as :meth:`_to_tensor` makes it, without torch."""

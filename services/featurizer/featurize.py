@@ -32,9 +32,10 @@ class FeaturizerParams:
                               "the fastest installed (openvino, onnxruntime, torch)")
     precision: str = param(FP32, choices=PRECISIONS,
                            help="the CNN's arithmetic: fp32, or bf16 on the openvino backend where the CPU computes "
-                                "it natively (AVX-512 BF16, AMX): about twice the crops per second, features within "
-                                "cosine 0.94 of fp32's, and category ACC moved by up to 1.2 points on the turntable "
-                                "benchmark (README), so fp32 stays the default")
+                                "it natively (AVX-512 BF16, AMX), with the first block kept nearly exact: about twice "
+                                "the crops per second, features within cosine 0.995 of fp32's, and the turntable "
+                                "benchmark's mean ACC over 30 seeds moved by -0.4 to +1.0 points (README), so fp32 "
+                                "stays the default")
 
 
 def extractor_from_params(params: FeaturizerParams, model_cache_dir: str | None = None) -> FeatureExtractor:

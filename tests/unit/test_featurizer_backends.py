@@ -122,11 +122,79 @@ def test_bf16_runs_in_bf16_and_stays_near_fp32(crops, torch_features, model_cach
     extractor = EfficientNetLite0Extractor(batch_size=BATCH, num_threads=1, backend="openvino",
                                            model_cache_dir=model_cache, precision="bf16")
     assert extractor.precision == "bf16"
-    assert extractor.config == {"backend": "openvino", "precision": "bf16"}     # a feature cache of its own
+    # a feature cache of its own, apart from plain bf16's (before the split)
+    assert extractor.config == {"backend": "openvino", "precision": "bf16", "bf16_split": backends.BF16_SPLIT_VERSION}
+    assert extractor.model_path.endswith(f"-bf16split{backends.BF16_SPLIT_VERSION}.onnx")
     max_diff, min_cosine = agreement(extractor.extract(crops), torch_features)
     # bf16 keeps 8 bits of mantissa: far from fp32's 1e-4 (so it did run in bf16), yet every crop's vector
-    # points the same way (measured on these crops: max abs diff 0.73, cosine >= 0.9907)
-    assert max_diff > 1e-2 and min_cosine >= 0.98, (max_diff, min_cosine)
+    # points the same way. Measured on these crops: with the first block split, max abs diff 0.36 and cosine
+    # >= 0.9981; plain bf16 (the model not split) gave 0.73 and 0.9907, which this bound refuses.
+    assert max_diff > 1e-2 and min_cosine >= 0.997, (max_diff, min_cosine)
+
+
+def test_round_to_bf16_ties_to_even():
+    # bf16 keeps 7 mantissa bits: the numbers next to 1 are 1 + 2^-7 and 1 + 2^-6
+    x = np.array([1.0, 1 + 2**-8, 1 + 3 * 2**-8, 1 + 2**-8 + 2**-20, -(1 + 3 * 2**-8), 0.0], np.float32)
+    expected = np.array([1.0, 1.0, 1 + 2**-6, 1 + 2**-7, -(1 + 2**-6), 0.0], np.float32)
+    np.testing.assert_array_equal(backends.round_to_bf16(x), expected)
+
+
+def tiny_conv_model(weights: np.ndarray, bias: np.ndarray):
+    """ONNX: x (1, 1, 3, 3) -> "first" Conv 3x3 (the given weights and bias) -> "second" Conv 1x1 (weight 2)."""
+    from onnx import TensorProto, helper, numpy_helper
+    nodes = [helper.make_node("Conv", ["x", "w1", "b1"], ["h"], name="/first/Conv"),
+             helper.make_node("Conv", ["h", "w2"], ["y"], name="/second/Conv")]
+    inits = [numpy_helper.from_array(weights, "w1"), numpy_helper.from_array(bias, "b1"),
+             numpy_helper.from_array(np.full((1, 1, 1, 1), 2.0, np.float32), "w2")]
+    graph = helper.make_graph(nodes, "tiny", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 1, 3, 3])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)], inits)
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", backends.OPSET)])
+
+
+@pytest.mark.skipif(not backends.installed(backends.ONNXRUNTIME), reason="onnxruntime not installed")
+def test_split_convolutions_keeps_the_function_with_bf16_exact_high_weights():
+    import onnxruntime
+    from onnx import numpy_helper
+    # a cancelling edge filter, as in the first block: its weights are not bf16 numbers
+    weights = np.array([[[[10.03, -10.01, 0.3], [1e-3, 0.0, -7.77], [5.5, -5.5, 1 + 2**-9]]]], np.float32)
+    bias = np.array([0.25], np.float32)
+    model = tiny_conv_model(weights, bias)
+    x = np.arange(9, dtype=np.float32).reshape(1, 1, 3, 3) / 8
+    # by hand: y = 2 (sum(w * x) + 0.25)
+    expected = 2 * (float((weights.astype(np.float64) * x).sum()) + 0.25)
+
+    def run(m) -> float:
+        return float(onnxruntime.InferenceSession(m.SerializeToString()).run(["y"], {"x": x})[0].item())
+    assert run(model) == pytest.approx(expected, abs=1e-5)
+
+    assert backends.split_convolutions(model, "/first/") == 1
+    assert [n.op_type for n in model.graph.node] == ["Conv", "Conv", "Add", "Conv"]     # "/second/" kept whole
+    inits = {w.name: numpy_helper.to_array(w) for w in model.graph.initializer}
+    assert "w1" not in inits                                    # the unsplit weights are not kept
+    high, low = inits["w1.bf16_high"], inits["w1.bf16_low"]
+    assert not (high.view(np.uint32) & 0xFFFF).any()            # exactly bf16 numbers
+    np.testing.assert_array_equal(high + low, weights)          # nothing lost
+    assert np.abs(low).max() <= np.abs(weights).max() * 2**-8 and np.abs(low).max() > 0
+    assert run(model) == pytest.approx(expected, abs=1e-5)      # the same function
+    assert backends.split_convolutions(model, "/absent/") == 0
+
+
+@pytest.mark.skipif(not backends.installed(backends.OPENVINO), reason="openvino not installed")
+def test_the_bf16_model_is_derived_once_and_again_when_its_source_changes(tmp_path):
+    path, written = backends.ensure_bf16_onnx(128, cache_dir=str(tmp_path))
+    assert written and os.path.exists(path + ".json")
+    again, written = backends.ensure_bf16_onnx(128, cache_dir=str(tmp_path))
+    assert again == path and not written
+    # corrupting the derived file (same size) is caught by its checksum
+    size = os.path.getsize(path)
+    with open(path, "r+b") as f:
+        f.seek(size // 2)
+        f.write(b"\0" * 4096)
+    assert backends.ensure_bf16_onnx(128, cache_dir=str(tmp_path)) == (path, True)
+    # so is a new export of the source it was derived from
+    source, _ = backends.ensure_onnx(128, cache_dir=str(tmp_path))
+    os.unlink(source)
+    assert backends.ensure_bf16_onnx(128, cache_dir=str(tmp_path)) == (path, True)
 
 
 def test_bf16_is_refused_where_it_cannot_run(monkeypatch):
