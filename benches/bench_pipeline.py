@@ -44,6 +44,7 @@ from rws.live_eval import live_scores, mask_categories
 from common.recording import RecordingWriter, iter_recording, read_info
 from common.wire import decode_sequence, decode_tracks, read_trace
 from common.zenoh_session import client_arguments, open_client
+from services.featurizer.backends import precision_choices
 from services.featurizer.extractors import extractor_names
 from services.recorder.synth import default_recording
 
@@ -271,7 +272,7 @@ def main() -> int:
     parser.add_argument("--featurizer-threads", type=int, default=1,
                         help="torch threads of the featurizer, alone and in the pipeline (default 1: with 2 on a "
                              "busy 2-core machine the CNN ran 10x slower, threads waiting for each other)")
-    parser.add_argument("--featurizer-precision", choices=["fp32", "bf16"], default="fp32",
+    parser.add_argument("--featurizer-precision", choices=precision_choices(), default="fp32",
                         help="the featurizer's --precision (default fp32, its default)")
     parser.add_argument("--segmenter-workers", type=int, default=0,
                         help="the segmenter's --workers (default 0: its own default, one per CPU up to 2)")

@@ -69,7 +69,7 @@ class EvalOptions:
     cache_dir: str | None = None
     progress: bool = True
     backend: str = "auto"                   # the CNN's inference backend (FeaturizerParams.backend)
-    precision: str = "fp32"                 # its arithmetic (FeaturizerParams.precision)
+    precision: str = "fp32"                 # its arithmetic: fp32, bf16 or auto (FeaturizerParams.precision)
     model_cache_dir: str | None = None      # where its ONNX export is cached (default ~/.cache/rws/models)
     dask_scheduler: str | None = None       # featurize on this Dask cluster's workers (rws.distributed)
     dask_workers: int | None = None         # or on a local Dask cluster of this many worker processes

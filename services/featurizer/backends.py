@@ -260,6 +260,22 @@ def native_bf16() -> bool:
     return "BF16" in openvino.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
 
 
+def precision_choices() -> list[str]:
+    """The values of --precision: auto, then every precision."""
+    return [AUTO, *PRECISIONS]
+
+
+def resolve_precision(precision: str, backend: str) -> str:
+    """The precision ``precision`` names on the resolved ``backend``.
+
+    auto is bf16 where the backend is openvino and the CPU computes bf16
+    natively, fp32 elsewhere; fp32 and bf16 are checked by :func:`check_precision`.
+    """
+    if precision == AUTO:
+        return BF16 if backend == OPENVINO and native_bf16() else FP32
+    return check_precision(precision, backend)
+
+
 def check_precision(precision: str, backend: str) -> str:
     """``precision`` if this backend and CPU can run it; raises ValueError naming what is missing.
 
@@ -267,7 +283,7 @@ def check_precision(precision: str, backend: str) -> str:
     elsewhere OpenVINO would run fp32 under the bf16 name, or emulate it slowly.
     """
     if precision not in PRECISIONS:
-        raise ValueError(f"unknown precision {precision!r}; choose one of {list(PRECISIONS)}")
+        raise ValueError(f"unknown precision {precision!r}; choose one of {precision_choices()}")
     if precision == BF16:
         if backend != OPENVINO:
             raise ValueError(f"precision bf16 needs the openvino backend, not {backend!r}")

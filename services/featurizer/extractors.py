@@ -84,7 +84,9 @@ class EfficientNetLite0Extractor(FeatureExtractor):
     precision : "fp32", or "bf16" on the openvino backend where the CPU
         computes bf16 natively (about twice as fast; the first block kept
         nearly exact, see backends.split_convolutions; features within cosine
-        0.995 of fp32's, see FeaturizerParams.precision).
+        0.995 of fp32's, see FeaturizerParams.precision), or "auto": bf16
+        where it runs natively, fp32 elsewhere. The resolved name is
+        ``self.precision``.
     """
 
     name = "efficientnet-lite0"
@@ -96,7 +98,7 @@ class EfficientNetLite0Extractor(FeatureExtractor):
         from services.featurizer import backbone, backends
         assert backbone.FEATURE_DIM == self.dim
         self.backend = backends.resolve_backend(backend)
-        self.precision = backends.check_precision(precision, self.backend)
+        self.precision = backends.resolve_precision(precision, self.backend)
         if int(input_size) != input_size or input_size < 32:
             raise ValueError(f"input_size must be an integer >= 32, got {input_size!r}")
         if int(batch_size) != batch_size or batch_size < 1:

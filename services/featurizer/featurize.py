@@ -14,7 +14,7 @@ from tqdm import tqdm
 from common.params import param
 from common.types import Frame, Segment
 from services.featurizer.crops import crop_segment
-from services.featurizer.backends import AUTO, FP32, PRECISIONS, backend_choices
+from services.featurizer.backends import AUTO, FP32, backend_choices, precision_choices
 from services.featurizer.extractors import EXTRACTORS, EfficientNetLite0Extractor, FeatureExtractor, extractor_names, make_extractor
 
 
@@ -30,12 +30,13 @@ class FeaturizerParams:
                          help="how the CNN runs: eager torch, or the same network and weights exported to ONNX "
                               "(cached beside the feature cache) and run, fp32, by onnxruntime or openvino; auto: "
                               "the fastest installed (openvino, onnxruntime, torch)")
-    precision: str = param(FP32, choices=PRECISIONS,
+    precision: str = param(FP32, choices=precision_choices,
                            help="the CNN's arithmetic: fp32, or bf16 on the openvino backend where the CPU computes "
                                 "it natively (AVX-512 BF16, AMX), with the first block kept nearly exact: about twice "
-                                "the crops per second, features within cosine 0.995 of fp32's, and the turntable "
-                                "benchmark's mean ACC over 30 seeds moved by -0.4 to +1.0 points (README), so fp32 "
-                                "stays the default")
+                                "the crops per second, features within cosine 0.995 of fp32's; auto: bf16 where it "
+                                "runs natively, fp32 elsewhere. fp32 stays the default because bf16 moved the paper's "
+                                "weighted-graph row of the turntable benchmark by +0.85 ACC over 120 seeds, more "
+                                "than the 0.5 allowed (README)")
 
 
 def extractor_from_params(params: FeaturizerParams, model_cache_dir: str | None = None) -> FeatureExtractor:

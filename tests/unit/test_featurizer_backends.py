@@ -206,7 +206,21 @@ def test_bf16_is_refused_where_it_cannot_run(monkeypatch):
     with pytest.raises(ValueError, match="natively"):
         backends.check_precision("bf16", "openvino")
     assert backends.check_precision("fp32", "torch") == "fp32"
-    assert FeaturizerParams().precision == "fp32"
+
+
+def test_auto_precision_is_bf16_only_where_it_runs_natively(monkeypatch):
+    monkeypatch.setattr(backends, "native_bf16", lambda: True)
+    assert backends.resolve_precision("auto", "openvino") == "bf16"
+    assert backends.resolve_precision("auto", "onnxruntime") == "fp32"
+    assert backends.resolve_precision("auto", "torch") == "fp32"
+    assert EfficientNetLite0Extractor(backend="torch", precision="auto").precision == "fp32"
+    monkeypatch.setattr(backends, "native_bf16", lambda: False)
+    assert backends.resolve_precision("auto", "openvino") == "fp32"
+    assert backends.resolve_precision("fp32", "openvino") == "fp32"
+    with pytest.raises(ValueError, match="natively"):
+        backends.resolve_precision("bf16", "openvino")
+    with pytest.raises(ValueError, match="unknown precision"):
+        backends.resolve_precision("fp16", "openvino")
 
 
 def test_auto_is_the_fastest_installed_and_unknown_names_fail():
