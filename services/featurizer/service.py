@@ -32,8 +32,9 @@ class FeaturizerWiring:
         self.service, self.crop_context = service, params.crop_context
         self.extractor = extractor_from_params(params)
         service.info["extractor"] = self.extractor.name
-        if hasattr(self.extractor, "backend"):
+        if hasattr(self.extractor, "backend"):      # a CNN: say what --backend and --precision auto chose
             service.info["backend"] = self.extractor.backend
+            service.info["precision"] = self.extractor.precision
         service.subscribe("segments", service.keys.segments(), self.on_segments, reliable=True,
                           history=SEGMENTS_CACHE)
 

@@ -223,6 +223,16 @@ def test_auto_precision_is_bf16_only_where_it_runs_natively(monkeypatch):
         backends.resolve_precision("fp16", "openvino")
 
 
+def test_the_featurizer_service_reports_what_auto_chose(monkeypatch):
+    from types import SimpleNamespace
+    from services.featurizer.service import FeaturizerWiring, build_parser
+    monkeypatch.setattr(backends, "native_bf16", lambda: False)
+    service = SimpleNamespace(info={}, keys=SimpleNamespace(segments=lambda: "rws/segments/**"),
+                              subscribe=lambda *args, **kwargs: None)
+    FeaturizerWiring(service, build_parser().parse_args(["--backend", "torch", "--precision", "auto"]))
+    assert service.info == {"extractor": "efficientnet-lite0", "backend": "torch", "precision": "fp32"}
+
+
 def test_auto_is_the_fastest_installed_and_unknown_names_fail():
     expected = next(b for b in backends.SPEED_ORDER if backends.installed(b))
     assert backends.resolve_backend("auto") == expected
