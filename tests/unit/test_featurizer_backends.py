@@ -206,6 +206,7 @@ def test_bf16_is_refused_where_it_cannot_run(monkeypatch):
     with pytest.raises(ValueError, match="natively"):
         backends.check_precision("bf16", "openvino")
     assert backends.check_precision("fp32", "torch") == "fp32"
+    assert FeaturizerParams().precision == "fp32"
 
 
 def test_auto_precision_is_bf16_only_where_it_runs_natively(monkeypatch):
