@@ -367,6 +367,21 @@ def demo_recording(folder: str) -> str:
     return path
 
 
+def terminate(children: list[subprocess.Popen], timeout: float) -> None:
+    """SIGTERM to every child still running, all at once (they shut down in parallel); those still running
+    ``timeout`` seconds later are killed. Returns when every child has exited."""
+    for child in children:
+        if child.poll() is None:
+            child.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + timeout
+    for child in children:
+        try:
+            child.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            child.kill()
+            child.wait()
+
+
 class Processes:
     """Child processes started by `rws up` (or a test): each one's output goes to a log file."""
 
@@ -384,26 +399,10 @@ class Processes:
         return child
 
     def stop(self, name: str, timeout: float = 20.0) -> None:
-        child = self.children.pop(name)
-        if child.poll() is None:
-            child.send_signal(signal.SIGTERM)
-            try:
-                child.wait(timeout)
-            except subprocess.TimeoutExpired:
-                child.kill()
-                child.wait()
+        terminate([self.children.pop(name)], timeout)
 
     def stop_all(self, timeout: float = 20.0) -> None:
-        for child in self.children.values():    # all at once: they shut down in parallel
-            if child.poll() is None:
-                child.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + timeout
-        for child in self.children.values():
-            try:
-                child.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                child.kill()
-                child.wait()
+        terminate(list(self.children.values()), timeout)
         self.children.clear()
 
     def exited(self) -> list[tuple[str, int]]:

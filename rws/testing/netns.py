@@ -140,14 +140,8 @@ class Hosts:
         child.wait()
 
     def stop(self, name: str, timeout: float = 20.0) -> None:
-        child = self.children.pop(name)
-        if child.poll() is None:
-            child.send_signal(signal.SIGTERM)
-            try:
-                child.wait(timeout)
-            except subprocess.TimeoutExpired:
-                child.kill()
-                child.wait()
+        from rws.live import terminate
+        terminate([self.children.pop(name)], timeout)
 
     def exited(self) -> list[tuple[str, int]]:
         return [(n, c.returncode) for n, c in self.children.items() if c.poll() is not None]
@@ -190,16 +184,8 @@ class Hosts:
 
     def close(self) -> None:
         """Stop every process (SIGTERM, then SIGKILL), then remove the namespaces and links: always safe."""
-        for child in self.children.values():
-            if child.poll() is None:
-                child.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + 15.0
-        for child in self.children.values():
-            try:
-                child.wait(max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                child.kill()
-                child.wait()
+        from rws.live import terminate
+        terminate(list(self.children.values()), 15.0)
         self.children.clear()
         _run("ip", "link", "del", self.control_if, check=False)     # the one end in this namespace
         for ns in self.ns.values():
