@@ -27,10 +27,6 @@ client subscribes to them, and colour is decoded for crops only while one subscr
 from __future__ import annotations
 
 import json
-import logging
-import queue
-import signal
-import threading
 import time
 from collections import OrderedDict
 
@@ -38,9 +34,8 @@ import cv2
 import numpy as np
 
 from common.codec import MessageError, unpack_array
-from rws.live_join import FrameJoin, JoinedFrame, TrackCategories, category_color
-
-log = logging.getLogger(__name__)
+from rws.live_join import JoinedFrame, TrackCategories, category_color
+from rws.live_watch import PipelineWatcher
 
 IMAGE_TOPIC = "/rws/{camera}/image"
 MASKS_TOPIC = "/rws/{camera}/masks"
@@ -236,47 +231,23 @@ def cmd_view(args) -> int:
         session.close()
 
 
-class Viewer:
-    """The wiring: Zenoh callbacks queue payloads; one loop decodes, joins and logs to the foxglove channels."""
+class Viewer(PipelineWatcher):
+    """Logs every complete frame, the labels and the category mosaic to the foxglove channels."""
 
     def __init__(self, session, keys, channels: Channels):
-        self.session, self.keys, self.channels = session, keys, channels
-        self.join = FrameJoin()
-        self.categories = TrackCategories()
+        super().__init__(session, keys, inbox_size=64)
+        self.channels = channels
         self.examples = Examples()
-        self.inbox: queue.Queue = queue.Queue(64)
-        self.lost = self.rejected = self.frames = 0
-        self.refresh = threading.Event()
-        self.stop = threading.Event()
+        self.frames = 0
         self._next_repeat = 0.0
 
-    def _offer(self, kind: str, sample) -> None:
-        try:
-            self.inbox.put_nowait((kind, sample.payload.to_bytes()))
-        except queue.Full:        # never block Zenoh's thread: the pipeline's publishers must not wait for a view
-            self.lost += 1
+    def segments(self, message, packed: dict) -> None:
+        image = self.channels.camera(message.camera_id)[0]
+        if image.has_sinks():
+            image.log(compressed_image(packed, message.timestamp_ns, message.camera_id),
+                      log_time=message.timestamp_ns)
 
-    def handle(self, kind: str, payload: bytes) -> None:
-        from common.wire import decode_segments_packed, decode_tracks
-        now = time.monotonic()
-        try:
-            if kind == "segments":
-                message, packed = decode_segments_packed(payload)
-                image = self.channels.camera(message.camera_id)[0]
-                if image.has_sinks():
-                    image.log(compressed_image(packed, message.timestamp_ns, message.camera_id),
-                              log_time=message.timestamp_ns)
-                joined = self.join.add_segments(message, packed, now)
-            else:
-                joined = self.join.add_tracks(decode_tracks(payload), now)
-        except MessageError as exc:
-            self.rejected += 1
-            log.warning("rejected a %s message: %s", kind, exc)
-            return
-        if joined is not None:
-            self.show(joined)
-
-    def show(self, frame: JoinedFrame) -> None:
+    def frame(self, frame: JoinedFrame) -> None:
         self.frames += 1
         _, masks, tracks = self.channels.camera(frame.segments.camera_id)
         if masks.has_sinks() or tracks.has_sinks():
@@ -303,40 +274,14 @@ class Viewer:
                 timestamp=_timestamp(now), frame_id="categories",
                 data=jpeg(category_mosaic(self.examples.by_category(self.categories))), format="jpeg"), log_time=now)
 
-    def get_labels(self) -> None:
-        from rws.live import get_labels, labels_selector
-        try:
-            self.categories.update(get_labels(self.session, labels_selector(self.keys, masks=True), 5.0))
-        except ValueError as exc:
-            log.info("%s", exc)
+    def turn(self, refreshed: bool) -> None:
+        # at once after new labels, and again every 2 s for panels opened since
+        if refreshed or time.monotonic() >= self._next_repeat:
+            self._next_repeat = time.monotonic() + 2.0
+            self.publish_labels()
 
     def run(self, duration: float | None = None) -> int:
-        subscribers = [self.session.declare_subscriber(self.keys.segments(), lambda s: self._offer("segments", s)),
-                       self.session.declare_subscriber(self.keys.tracks(), lambda s: self._offer("tracks", s)),
-                       self.session.declare_subscriber(self.keys.label_events, lambda s: self.refresh.set())]
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
-            signal.signal(signal.SIGINT, lambda *_: self.stop.set())
-        self.get_labels()
-        deadline = time.monotonic() + duration if duration else None
-        try:
-            while not self.stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                try:
-                    self.handle(*self.inbox.get(timeout=0.05))
-                    while True:
-                        self.handle(*self.inbox.get_nowait())
-                except queue.Empty:
-                    pass
-                if self.refresh.is_set():
-                    self.refresh.clear()
-                    self.get_labels()
-                    self._next_repeat = 0.0
-                if time.monotonic() >= self._next_repeat:    # again every 2 s, for panels opened since
-                    self._next_repeat = time.monotonic() + 2.0
-                    self.publish_labels()
-        finally:
-            for s in subscribers:
-                s.undeclare()
+        self.watch(duration)
         print(f"rws view: {self.frames} frames shown; lost {self.lost} (queue full), unpaired "
               f"{self.join.dropped + self.join.mismatched}, rejected {self.rejected}", flush=True)
         return 0

@@ -31,18 +31,15 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import queue
-import signal
-import threading
 import time
 from collections import deque
 from functools import lru_cache
 
 import numpy as np
 
-from common.codec import MessageError
 from common.keys import ros2_node_token, ros2_publish_key, ros2_publisher_token
-from rws.live_join import FrameJoin, JoinedFrame, TrackCategories
+from rws.live_join import JoinedFrame, TrackCategories
+from rws.live_watch import PipelineWatcher
 from services.recorder.ros2.encode import header as ros2_header
 
 log = logging.getLogger(__name__)
@@ -197,30 +194,18 @@ def cmd_ros2(args) -> int:
         session.close()
 
 
-class Bridge:
-    """The wiring: Zenoh callbacks only queue payloads; one loop decodes, joins and publishes."""
+class Bridge(PipelineWatcher):
+    """Publishes every complete frame, once its tracks have categories (or waited long enough), to ROS 2."""
 
     def __init__(self, session, keys, args):
-        self.session, self.keys, self.args = session, keys, args
+        super().__init__(session, keys, inbox_size=256)
+        self.args = args
         self.hash = args.type_hash or type_hash()
         self.zid = str(session.info.zid())
-        self.join = FrameJoin()
-        self.categories = TrackCategories()
         self.waiting = DetectionQueue(args.max_wait_s)
-        self.inbox: queue.Queue = queue.Queue(256)
-        self.lost = 0
-        self.rejected = 0
         self.published = 0
-        self.refresh = threading.Event()
-        self.stop = threading.Event()
         self._publishers: dict[str, tuple] = {}
         self._tokens = []
-
-    def _offer(self, kind: str, sample) -> None:
-        try:
-            self.inbox.put_nowait((kind, sample.payload.to_bytes()))
-        except queue.Full:
-            self.lost += 1
 
     def publisher(self, camera: str):
         """The Zenoh publisher of ``camera``'s topic, with its GID and sequence counter (declared once)."""
@@ -246,61 +231,29 @@ class Bridge:
         entry[0].put(encode_detections(message), attachment=rmw_attachment(entry[2], time.time_ns(), entry[1]))
         self.published += 1
 
-    def get_labels(self) -> None:
-        from rws.live import get_labels, labels_selector
-        try:
-            self.categories.update(get_labels(self.session, labels_selector(self.keys, masks=True), 5.0))
-        except ValueError as exc:   # no grapher yet, or no labels yet
-            log.info("%s", exc)
+    def frame(self, frame: JoinedFrame) -> None:
+        self.waiting.add(frame)
 
-    def handle(self, kind: str, payload: bytes) -> None:
-        from common.wire import decode_segments_packed, decode_tracks
-        now = time.monotonic()
-        try:
-            if kind == "segments":
-                joined = self.join.add_segments(*decode_segments_packed(payload), now)
-            else:
-                joined = self.join.add_tracks(decode_tracks(payload), now)
-        except MessageError as exc:
-            self.rejected += 1
-            log.warning("rejected a %s message: %s", kind, exc)
-            return
-        if joined is not None:
-            self.waiting.add(joined)
-
-    def run(self) -> int:
-        subscribers = [self.session.declare_subscriber(self.keys.segments(), lambda s: self._offer("segments", s)),
-                       self.session.declare_subscriber(self.keys.tracks(), lambda s: self._offer("tracks", s)),
-                       self.session.declare_subscriber(self.keys.label_events, lambda s: self.refresh.set())]
+    def started(self) -> None:
         if not self.args.no_liveliness:     # after the subscribers: once the node is seen, it hears the pipeline
             self._tokens.append(self.session.liveliness().declare_token(
                 ros2_node_token(self.args.domain_id, self.zid, 0, NODE_NAME)))
-        if threading.current_thread() is threading.main_thread():
-            signal.signal(signal.SIGTERM, lambda *_: self.stop.set())
-            signal.signal(signal.SIGINT, lambda *_: self.stop.set())
-        self.get_labels()
-        deadline = time.monotonic() + self.args.duration if self.args.duration else None
         print(f"rws ros2 publish: {self.args.topic} on domain {self.args.domain_id}, type hash {self.hash}",
               flush=True)
+
+    def turn(self, refreshed: bool) -> None:
+        for frame in self.waiting.ready(self.categories, time.monotonic()):
+            self.put(frame)
+
+    def finished(self) -> None:
+        self.get_labels()
+        for frame in self.waiting.ready(self.categories, time.monotonic(), flush=True):
+            self.put(frame)
+
+    def run(self) -> int:
         try:
-            while not self.stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                try:
-                    self.handle(*self.inbox.get(timeout=0.05))
-                    while True:
-                        self.handle(*self.inbox.get_nowait())
-                except queue.Empty:
-                    pass
-                if self.refresh.is_set():
-                    self.refresh.clear()
-                    self.get_labels()
-                for frame in self.waiting.ready(self.categories, time.monotonic()):
-                    self.put(frame)
-            self.get_labels()
-            for frame in self.waiting.ready(self.categories, time.monotonic(), flush=True):
-                self.put(frame)
+            self.watch(self.args.duration)
         finally:
-            for s in subscribers:
-                s.undeclare()
             for token in self._tokens:
                 token.undeclare()
         print(f"rws ros2 publish: {self.published} Detection2DArray messages; lost {self.lost + self.waiting.dropped}"
