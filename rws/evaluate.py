@@ -306,13 +306,13 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
                   n_categories: int, params: MethodParams, seed: int, trained: dict | None = None) -> np.ndarray:
     """Category label of every mask under one compared method, for one seed.
 
-    ``trained`` (one dict per seed) keeps each trained Gamma(Phi); with
-    ``--no-cancel-false-negatives`` and no partial track (always so with
-    given masks, or with ``--partial-track-share 0``) rws-sequence-spectral
-    clusters the very embedding rws-weighted trains (same triplets, same
-    seed), which is then trained once.
+    ``trained`` (one dict per seed) keeps each trained Gamma(Phi); without
+    false-negative cancelling (the default) and with no partial track (always
+    so with given masks, or with ``--partial-track-share 0``)
+    rws-sequence-spectral clusters the very embedding rws-weighted trains
+    (same triplets, same seed), which is then trained once.
     """
-    # the paper's rows train as the paper does; only ours cancels false negatives (TrainParams says how) and
+    # the paper's rows train as the paper does; only ours may cancel false negatives (TrainParams says when) and
     # leaves partial tracks out of anchors and positives (GraphParams.partial_track_share)
     ours = method == "rws-sequence-spectral"
     train = TrainParams(**{**asdict(params.train), "seed": seed,
@@ -351,8 +351,9 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
     if gamma not in trained:
         trained[gamma] = _trained_embedding(masks, triplets, train, seed)
     if ours:
-        # ours: Gamma on the paper's weighted-graph triplets less those of partial tracks, false negatives
-        # cancelled in its second half, then the sequences partitioned, each mask taking its sequence's label
+        # ours: Gamma on the paper's weighted-graph triplets less those of partial tracks (with
+        # --cancel-false-negatives, likely false negatives left out in its second half), then the sequences
+        # partitioned, each mask taking its sequence's label
         return label_masks(trained[gamma], masks.sequence_index, n_categories, seed, "sequence-spectral",
                            partition=params.partition, graph_weights=graph.weights)
     return category_labels(trained[gamma], n_categories, seed=seed, n_init=params.kmeans_n_init)

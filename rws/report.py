@@ -25,7 +25,7 @@ METHOD_TITLES = {
     "dec": "DEC",
     "deepcluster": "DeepCluster",
     "features-sequence-spectral": "Phi + sequence spectral (no graph)",
-    "rws-sequence-spectral": "Ours: Gamma, false negatives cancelled, + sequence spectral (default)",
+    "rws-sequence-spectral": "Ours: Gamma + sequence spectral (default)",
 }
 MATCHING_TITLES = {
     "mean-feature-distance": "Mean feature distance",

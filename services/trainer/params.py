@@ -35,9 +35,11 @@ class TrainParams:
                            "default initialisation, as in the paper)")
     hidden_dim: int = param(512, type=positive_int, help="hidden width of Gamma (the paper: 512)")
     out_dim: int = param(128, type=positive_int, help="embedding size of Gamma (the paper: 128)")
+    # off since measured again (README, "False negatives"): from 0.6 points better to 1.2 worse on seven
+    # development sets, 2.3 worse on average on the 3-category subsets of fruits360
     cancel_false_negatives: bool = param(
-        True, help="ours (the default method and the live trainer): in the second half of a training run's epochs, "
-                   "a triplet whose negative lies closer to the anchor than its positive in the current Gamma is "
-                   "left out of the step, as a likely false negative (a same-category sequence drawn from the "
-                   "walk's complement: about 1 in K of them). The paper's rows always train without it")
+        False, help="ours (the default method and the live trainer): in the second half of a training run's epochs, "
+                    "leave out of each step the triplets whose negative lies closer to the anchor than its positive "
+                    "in the current Gamma, as likely false negatives (a same-category sequence drawn from the "
+                    "walk's complement: about 1 in K of them). The paper's rows always train without it")
     seed: int = param(0, type=non_negative_int, help="seeds initialisation and batch order")

@@ -63,8 +63,8 @@ def _trained_after_weighted_and_ours(masks: MaskSet, params: MethodParams) -> se
     return set(trained)
 
 
-def test_ours_without_cancelling_reuses_the_weighted_gamma_only_when_no_partial_track_is_left_out():
-    params = replace(FAST, train=replace(FAST.train, cancel_false_negatives=False))
+def test_ours_by_default_reuses_the_weighted_gamma_only_when_no_partial_track_is_left_out():
+    params = FAST                                               # TrainParams' default: no false-negative cancelling
     whole = blob_masks()                                        # every sequence has 6 masks
     assert _trained_after_weighted_and_ours(whole, params) == {"rws-weighted"}
     keep = ~((whole.sequence_index == 0) & (whole.frame_index >= 2))   # sequence 0 keeps 2 of 6: partial
@@ -74,6 +74,8 @@ def test_ours_without_cancelling_reuses_the_weighted_gamma_only_when_no_partial_
     assert _trained_after_weighted_and_ours(cut, params) == {"rws-weighted", "rws-sequence-spectral"}
     every = replace(params, graph=replace(params.graph, partial_track_share=0.0))
     assert _trained_after_weighted_and_ours(cut, every) == {"rws-weighted"}
+    cancelling = replace(params, train=replace(params.train, cancel_false_negatives=True))
+    assert _trained_after_weighted_and_ours(whole, cancelling) == {"rws-weighted", "rws-sequence-spectral"}
 
 
 def test_more_categories_than_sequences_is_a_clear_error():
