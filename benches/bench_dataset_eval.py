@@ -50,9 +50,9 @@ FULL_SETS = {
     "CORe50 (128x128 release, no depth)": (164_866, 1, "crop", False),
     "YCB-Video (640x480)": (133_827, 5, "640x480", True),
 }
-# the masks' arrays (1280-d float32 features, 48x48 RGB thumbnails, indices) grow with the masks;
-# the rest of the peak (torch, the backbone, one run's training) does not
-BYTES_PER_MASK = 1280 * 4 + 48 * 48 * 3 + 6 * 8
+# the masks' arrays (1280-d float32 Phi and 112 mid-level columns, 48x48 RGB thumbnails, indices) grow with the
+# masks; the rest of the peak (torch, the backbone, one run's training) does not
+BYTES_PER_MASK = (1280 + 112) * 4 + 48 * 48 * 3 + 6 * 8
 
 
 def segment_ms_640x480(recording: str, n: int = 20) -> float:

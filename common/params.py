@@ -71,6 +71,17 @@ def non_negative_int(text: str | int) -> int:
     return _int_at_least(text, 0)
 
 
+def non_negative_float(text: str | float) -> float:
+    """A finite number >= 0 (argparse type)."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"must be a number >= 0, got {text!r}") from None
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return value
+
+
 def parse_categories(text: str | int) -> int | str:
     """The number of categories K: a positive integer, or the word ``auto`` (returned as the string "auto")."""
     if isinstance(text, str) and text.strip().lower() == AUTO:

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.spatial.distance import cdist
 from tqdm import tqdm
 
+from common.descriptors import split_mid_level
 from common.metrics import best_f_beta, clustering_scores
 from common.types import Frame, GroundTruth, Segment, Sequence, Triplets
 from services.featurizer.crops import crop_segment
@@ -50,7 +51,7 @@ DEFAULT_METHOD = "rws-sequence-spectral"
 MATCHING_METHODS = ("mean-feature-distance", "top-ten-nearest-viewpoints", "cut-sequence-matching",
                     "viewpoint-matching")
 THUMBNAIL = 48
-CACHE_VERSION = 2   # 2: the segmentation's failure tiles are kept with the masks
+CACHE_VERSION = 3   # 2: the segmentation's failure tiles are kept with the masks; 3: and their mid-level columns
 
 
 @dataclass
@@ -62,7 +63,7 @@ class MaskSet:
     reads them.
     """
 
-    features: np.ndarray          # (n, d) float32
+    features: np.ndarray          # (n, d) float32: Phi
     sequence_index: np.ndarray    # (n,) int64, into sequence_ids
     video_index: np.ndarray       # (n,) int64, into video_ids
     frame_index: np.ndarray       # (n,) int64
@@ -76,6 +77,14 @@ class MaskSet:
     # automatic segmentation: the worst frames drawn (services.segmenter.quality.failure_tile), in the order of
     # segmentation["failures"], which says which frames they are
     failure_tiles: list[np.ndarray] = field(default_factory=list)
+    # (n, m) float32: the mid-level columns that came after Phi (common.descriptors); (n, 0) where there are none
+    mid_level: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.mid_level is None:
+            self.mid_level = np.zeros((len(self.features), 0), dtype=np.float32)
+        if len(self.mid_level) != len(self.features):
+            raise ValueError(f"{len(self.mid_level)} mid-level rows for {len(self.features)} masks")
 
     @property
     def video_of_sequence(self) -> np.ndarray:
@@ -95,7 +104,7 @@ class MaskSet:
     def save(self, path: str) -> None:
         np.savez(path, features=self.features, sequence_index=self.sequence_index,
                  video_index=self.video_index, frame_index=self.frame_index, category=self.category,
-                 instance=self.instance, thumbnails=self.thumbnails,
+                 instance=self.instance, thumbnails=self.thumbnails, mid_level=self.mid_level,
                  meta=json.dumps({"sequence_ids": self.sequence_ids, "video_ids": self.video_ids,
                                   "skipped": self.skipped, "segmentation": self.segmentation}),
                  **{f"failure_tile_{i}": tile for i, tile in enumerate(self.failure_tiles)})
@@ -107,7 +116,8 @@ class MaskSet:
             tiles = [z[f"failure_tile_{i}"] for i in range(sum(k.startswith("failure_tile_") for k in z.files))]
             return cls(z["features"], z["sequence_index"], z["video_index"], z["frame_index"], z["category"],
                        z["instance"], z["thumbnails"], meta["sequence_ids"], meta["video_ids"],
-                       meta["skipped"], meta["segmentation"], tiles)
+                       meta["skipped"], meta["segmentation"], tiles,
+                       z["mid_level"] if "mid_level" in z.files else None)
 
 
 @dataclass
@@ -290,9 +300,10 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
         quality["by_size"] = combine_by_size(size_parts)
         quality["per_frame"] = per_frame_summary(np.concatenate(frame_recall), np.concatenate(frame_precision))
         quality["failures"] = [caption for caption, _ in worst]
-    return MaskSet(np.concatenate(features).astype(np.float32), table[:, 0], table[:, 1], table[:, 2],
-                   table[:, 3], table[:, 4], np.stack(thumbnails), sequence_ids, video_ids, dict(skipped), quality,
-                   [tile for _, tile in worst])
+    phi, mid_level = split_mid_level(np.concatenate(features).astype(np.float32), extractor.name)
+    return MaskSet(np.ascontiguousarray(phi), table[:, 0], table[:, 1], table[:, 2], table[:, 3], table[:, 4],
+                   np.stack(thumbnails), sequence_ids, video_ids, dict(skipped), quality, [tile for _, tile in worst],
+                   np.ascontiguousarray(mid_level))
 
 
 def _trained_embedding(masks: MaskSet, triplets: Triplets, params: TrainParams, seed: int) -> np.ndarray:
@@ -326,9 +337,9 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
         return dec_labels(masks.features, n_categories, seed=seed)
     if method == "deepcluster":
         return deepcluster_labels(masks.features, n_categories, seed=seed)
-    if method == "features-sequence-spectral":   # the partition on Phi itself: no graph, no training
+    if method == "features-sequence-spectral":   # the partition on Phi itself (and the mid-level columns): no graph
         return label_masks(masks.features, masks.sequence_index, n_categories, seed, "sequence-spectral",
-                           partition=params.partition, graph_weights=graph.weights)
+                           partition=params.partition, graph_weights=graph.weights, mid_level=masks.mid_level)
     if method == "tracking":
         triplets = tracking_triplets(masks.video_of_sequence, n, seed=seed)
     elif method == "transitive":
@@ -353,9 +364,9 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
     if ours:
         # ours: Gamma on the paper's weighted-graph triplets less those of partial tracks (with
         # --cancel-false-negatives, likely false negatives left out in its second half), then the sequences
-        # partitioned, each mask taking its sequence's label
+        # partitioned on Gamma beside the mid-level columns, each mask taking its sequence's label
         return label_masks(trained[gamma], masks.sequence_index, n_categories, seed, "sequence-spectral",
-                           partition=params.partition, graph_weights=graph.weights)
+                           partition=params.partition, graph_weights=graph.weights, mid_level=masks.mid_level)
     return category_labels(trained[gamma], n_categories, seed=seed, n_init=params.kmeans_n_init)
 
 

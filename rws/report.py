@@ -24,8 +24,8 @@ METHOD_TITLES = {
     "rws-standard-triplet": "Ours (standard triplet loss)",
     "dec": "DEC",
     "deepcluster": "DeepCluster",
-    "features-sequence-spectral": "Phi + sequence spectral (no graph)",
-    "rws-sequence-spectral": "Ours: Gamma + sequence spectral (default)",
+    "features-sequence-spectral": "Phi + mid-level + sequence spectral (no graph)",
+    "rws-sequence-spectral": "Ours: Gamma + mid-level + sequence spectral (default)",
 }
 MATCHING_TITLES = {
     "mean-feature-distance": "Mean feature distance",

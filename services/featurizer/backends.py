@@ -40,7 +40,7 @@ TORCH, ONNXRUNTIME, OPENVINO = "torch", "onnxruntime", "openvino"
 BACKENDS = (TORCH, ONNXRUNTIME, OPENVINO)
 SPEED_ORDER = (OPENVINO, ONNXRUNTIME, TORCH)     # fastest first, as measured
 # Bump when the exported graph changes (outputs, opset, export options): older files are then not reused.
-EXPORT_VERSION = 1
+EXPORT_VERSION = 2     # 2: "features" carries the mid-level columns after Phi
 OPSET = 17
 MODEL_NAME = "efficientnet-lite0"
 
@@ -121,8 +121,10 @@ def _write_sidecar(path: str, meta: dict) -> None:
 
 
 def export_onnx(model, input_size: int, path: str) -> None:
-    """Write ``model`` (timm Lite0) as ONNX: input "x" (n, 3, s, s) float32; outputs "features" (n, 1280), "logits"."""
+    """Write ``model`` (timm Lite0) as ONNX: input "x" (n, 3, s, s) float32; outputs "features" (n, 1392: Phi,
+    then the mid-level columns, as backbone.phi_and_mid_level) and "logits" (n, 1000)."""
     import torch
+    from services.featurizer import backbone
 
     class FeaturesAndLogits(torch.nn.Module):
         def __init__(self, net):
@@ -130,8 +132,8 @@ def export_onnx(model, input_size: int, path: str) -> None:
             self.net = net
 
         def forward(self, x):
-            pooled = self.net.forward_head(self.net.forward_features(x), pre_logits=True)
-            return pooled, self.net.classifier(pooled)
+            phi, mid = backbone.phi_and_mid_level(self.net, x)
+            return torch.cat([phi, mid], dim=1), self.net.classifier(phi)
 
     example = torch.zeros(2, 3, int(input_size), int(input_size))
     with torch.no_grad(), warnings.catch_warnings():
@@ -174,7 +176,7 @@ def ensure_onnx(input_size: int, weights_path: str | None = None, cache_dir: str
 # 0.9994; any later part in fp32 instead, no better than all bf16. Its convolutions therefore run as two,
 # summed: the weights rounded to bf16, and the remainder (itself rounded, so each weight is kept to about
 # 2^-17 of itself): 0.9954 / 0.9994, in one compiled model, at plain bf16's speed within the noise.
-BF16_SPLIT_PREFIX = "/blocks/blocks.0/"
+BF16_SPLIT_PREFIX = "/blocks.0/"      # the first block's nodes, as the export (v2) names them
 BF16_SPLIT_VERSION = 1
 
 

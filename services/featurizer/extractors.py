@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from common.descriptors import LAYOUTS
 from services.featurizer.crops import BACKGROUND_GREY
 
 # torch and the backbone (timm) are imported by the extractor that needs them, when it is built:
@@ -55,10 +56,13 @@ class FeatureExtractor(ABC):
 
 
 class EfficientNetLite0Extractor(FeatureExtractor):
-    """1280-d pooled ImageNet features of EfficientNet-Lite0.
+    """Pooled ImageNet features of EfficientNet-Lite0: Phi (1280) then a mid-level descriptor (112).
 
-    The vector is the global average of the last feature map (after
-    conv_head, its BN and ReLU6), i.e. what feeds the classifier.
+    Phi is the global average of the last feature map (after conv_head, its
+    BN and ReLU6), i.e. what feeds the classifier. The last 112 columns are
+    the global average of stage 4's output (backbone.phi_and_mid_level),
+    read only by the final sequence partition; common.descriptors splits the
+    two.
 
     Parameters
     ----------
@@ -90,13 +94,14 @@ class EfficientNetLite0Extractor(FeatureExtractor):
     """
 
     name = "efficientnet-lite0"
-    dim = 1280      # backbone.FEATURE_DIM (checked when the model is built)
+    dim = 1280 + 112    # backbone.FEATURE_DIM + backbone.MID_LEVEL_DIM (checked when the model is built)
 
     def __init__(self, input_size: int = 160, batch_size: int = 64, num_threads: int | None = None,
                  channels_last: bool = True, weights_path: str | None = None, backend: str = "torch",
                  model_cache_dir: str | None = None, precision: str = "fp32"):
         from services.featurizer import backbone, backends
-        assert backbone.FEATURE_DIM == self.dim
+        assert LAYOUTS[self.name] == (backbone.FEATURE_DIM, backbone.MID_LEVEL_DIM)
+        assert sum(LAYOUTS[self.name]) == self.dim
         self.backend = backends.resolve_backend(backend)
         self.precision = backends.resolve_precision(precision, self.backend)
         if int(input_size) != input_size or input_size < 32:
@@ -125,10 +130,13 @@ class EfficientNetLite0Extractor(FeatureExtractor):
 
     @property
     def config(self) -> dict:
-        """What the feature cache keys on beyond the name: the backend, where it is not torch (whose
-        features were cached before backends existed), and the precision, where it is not fp32 (with the
-        version of the bf16 model's split first block, which changed its features)."""
-        config = {} if self.backend == "torch" else {"backend": self.backend}
+        """What the feature cache keys on beyond the name: the mid-level columns' stage, the backend, where
+        it is not torch (whose features were cached before backends existed), and the precision, where it
+        is not fp32 (with the version of the bf16 model's split first block, which changed its features)."""
+        from services.featurizer import backbone
+        config = {"mid_level_stage": backbone.MID_LEVEL_STAGE}
+        if self.backend != "torch":
+            config["backend"] = self.backend
         if self.precision == "fp32":
             return config
         from services.featurizer import backends
@@ -171,15 +179,15 @@ class EfficientNetLite0Extractor(FeatureExtractor):
             with torch.inference_mode():
                 for start in range(0, len(images), self.batch_size):
                     x = self._to_tensor(images[start:start + self.batch_size])
-                    pooled = self.model.forward_head(self.model.forward_features(x), pre_logits=True)
-                    outputs.append(self.model.classifier(pooled) if head else pooled)
+                    phi, mid = backbone.phi_and_mid_level(self.model, x)
+                    outputs.append(self.model.classifier(phi) if head else torch.cat([phi, mid], dim=1))
         finally:
             if self.num_threads is not None:
                 torch.set_num_threads(previous_threads)
         return torch.cat(outputs).numpy().astype(np.float32, copy=False)
 
     def extract(self, crops: Sequence[np.ndarray]) -> np.ndarray:
-        """Return the (n, 1280) float32 pooled features of ``n`` uint8 RGB crops."""
+        """Return the (n, 1392) float32 features (Phi, then the mid-level columns) of ``n`` uint8 RGB crops."""
         return self._run(crops, head=False)
 
     def classify(self, images: Sequence[np.ndarray], top_k: int = 5) -> list[list[tuple[int, float]]]:

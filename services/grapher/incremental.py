@@ -63,8 +63,8 @@ from services.grapher.graph import (_nearest_centroid, _top_per_row, cluster_his
 from services.grapher.labels import label_masks, sequence_labels, stable_relabel
 from services.grapher.sampling import mask_triplets, partial_tracks, random_walk_triplets, without_partial_tracks
 
-STATE_VERSION = 2           # 2: the sparse graph's pair list; a version 1 (dense) state is still read
-READABLE_VERSIONS = (1, 2)
+STATE_VERSION = 3           # 2: the sparse graph's pair list; 3: the mid-level columns; versions 1 and 2 still read
+READABLE_VERSIONS = (1, 2, 3)
 
 
 class _Square:
@@ -209,16 +209,19 @@ class LabelInputs:
     while add() or refit() run beside the refresh.
     """
 
-    features: np.ndarray        # (n_masks, d) float32
+    features: np.ndarray        # (n_masks, d) float32: Phi
     mask_sequence: np.ndarray   # (n_masks,) int64
     n_sequences: int
+    mid_level: np.ndarray | None = None    # (n_masks, m) float32, the featurizer's mid-level columns
 
 
 def partition_labels(embeddings: np.ndarray, mask_sequence: np.ndarray, n_sequences: int, n_categories: int,
-                     seed: int, n_init: int = 10, method: str = "sequence-spectral") -> SequenceLabels:
-    """K categories of the embedded masks (``method``: one of labels.LABELLINGS, as offline) and each sequence's
-    majority, in the labeller's own ids. Reads only its arguments, so it may run on another thread."""
-    masks = label_masks(embeddings, mask_sequence, n_categories, seed, method, n_init=n_init)
+                     seed: int, n_init: int = 10, method: str = "sequence-spectral",
+                     mid_level: np.ndarray | None = None) -> SequenceLabels:
+    """K categories of the embedded masks (``method``: one of labels.LABELLINGS, as offline; the sequence
+    partition joins ``mid_level`` to the embeddings, as offline) and each sequence's majority, in the labeller's
+    own ids. Reads only its arguments, so it may run on another thread."""
+    masks = label_masks(embeddings, mask_sequence, n_categories, seed, method, n_init=n_init, mid_level=mid_level)
     return SequenceLabels(masks, sequence_labels(masks, mask_sequence, n_sequences))
 
 
@@ -238,7 +241,8 @@ class IncrementalGraph:
         self.camera_ids: list[str] = []
         self.video_ids: list[str] = []
         self._row: dict[str, int] = {}
-        self._features: GrowableRows | None = None          # (n_masks, d) float32
+        self._features: GrowableRows | None = None          # (n_masks, d) float32: Phi
+        self._mid_level: GrowableRows | None = None         # (n_masks, m) float32: only the partition reads it
         self._mask_sequence = GrowableRows((), np.int64)    # (n_masks,) sequence row of each mask
         self._lengths = GrowableRows((), np.int64)          # (n_sequences,) masks per sequence
         self._cluster = GrowableRows((), np.int64)          # (n_masks,) global cluster of each mask
@@ -280,6 +284,11 @@ class IncrementalGraph:
         return self._features.view if self._features is not None else np.zeros((0, 0), np.float32)
 
     @property
+    def mid_level(self) -> np.ndarray:
+        """(n_masks, m) mid-level columns of the masks (m = 0 where the featurizer sent none)."""
+        return self._mid_level.view if self._mid_level is not None else np.zeros((self.n_masks, 0), np.float32)
+
+    @property
     def mask_sequence(self) -> np.ndarray:
         return self._mask_sequence.view
 
@@ -312,40 +321,51 @@ class IncrementalGraph:
 
     # ------------------------------------------------------------ updates
 
-    def add(self, items: list[tuple[str, str, str, np.ndarray]]) -> int:
-        """Add sequences given as (sequence_id, camera_id, video_id, features (n_i, d)).
+    def add(self, items: list[tuple]) -> int:
+        """Add sequences given as (sequence_id, camera_id, video_id, features (n_i, d)[, mid_level (n_i, m)]).
 
-        Sequences already known are skipped (a replay after a restart).
-        Returns how many were added. Raises ValueError for features that are
-        not finite or not of the graph's dimension.
+        ``features`` are Phi, which the graph is built on; ``mid_level`` the
+        featurizer's mid-level columns (common.descriptors), kept for the
+        partition only (none: m = 0). Sequences already known are skipped (a
+        replay after a restart). Returns how many were added. Raises
+        ValueError for features that are not finite or not of the graph's
+        dimensions.
         """
         fresh, seen = [], set()
-        for sequence_id, camera_id, video_id, features in items:
+        for sequence_id, camera_id, video_id, features, *rest in items:
             if sequence_id in self._row or sequence_id in seen:
                 continue
             features = check_features(features, f"features of sequence {sequence_id}")
-            if self.dim is not None and features.shape[1] != self.dim:
-                raise ValueError(f"sequence {sequence_id}: features have {features.shape[1]} dimensions, "
-                                 f"the graph has {self.dim}")
-            if fresh and features.shape[1] != fresh[0][3].shape[1]:
+            mid = np.zeros((len(features), 0), np.float32) if not rest or rest[0] is None else np.asarray(rest[0])
+            if mid.ndim != 2 or len(mid) != len(features):
+                raise ValueError(f"sequence {sequence_id}: {mid.shape} mid-level columns for {len(features)} masks")
+            if mid.shape[1]:
+                mid = check_features(mid, f"mid-level columns of sequence {sequence_id}")
+            dims = (features.shape[1], mid.shape[1])
+            if self.dim is not None and dims != (self.dim, self.mid_level.shape[1]):
+                raise ValueError(f"sequence {sequence_id}: features have {dims[0]} dimensions and {dims[1]} "
+                                 f"mid-level columns, the graph has {self.dim} and {self.mid_level.shape[1]}")
+            if fresh and dims != (fresh[0][3].shape[1], fresh[0][4].shape[1]):
                 raise ValueError(f"sequence {sequence_id}: features differ in dimension within one batch")
             seen.add(sequence_id)
-            fresh.append((sequence_id, camera_id, video_id, features))
+            fresh.append((sequence_id, camera_id, video_id, features, mid.astype(np.float32, copy=False)))
         if not fresh:
             return 0
         start = self.n_sequences
-        new_features = np.concatenate([f for *_, f in fresh])
-        lengths = np.array([len(f) for *_, f in fresh], dtype=np.int64)
+        new_features = np.concatenate([f for *_, f, _ in fresh])
+        lengths = np.array([len(f) for *_, f, _ in fresh], dtype=np.int64)
         local_sequence = np.repeat(np.arange(len(fresh)), lengths)
         if self._features is None:
             self._features = GrowableRows((new_features.shape[1],), np.float32)
+            self._mid_level = GrowableRows((fresh[0][4].shape[1],), np.float32)
             self._viewpoints = GrowableRows((self.params.n_viewpoints, new_features.shape[1]), np.float32)
-        for sequence_id, camera_id, video_id, _ in fresh:
+        for sequence_id, camera_id, video_id, *_ in fresh:
             self._row[sequence_id] = len(self.sequence_ids)
             self.sequence_ids.append(sequence_id)
             self.camera_ids.append(camera_id)
             self.video_ids.append(video_id)
         self._features.append(new_features)
+        self._mid_level.append(np.concatenate([m for *_, m in fresh]))
         self._mask_sequence.append(local_sequence + start)
         self._lengths.append(lengths)
         self._viewpoints.append(viewpoint_centroids(new_features, local_sequence, len(fresh),
@@ -475,7 +495,7 @@ class IncrementalGraph:
 
     def label_inputs(self) -> LabelInputs:
         """The masks and sequences as they stand, for a refresh that runs while the graph grows."""
-        return LabelInputs(self.features, self.mask_sequence, self.n_sequences)
+        return LabelInputs(self.features, self.mask_sequence, self.n_sequences, self.mid_level)
 
     def install_labels(self, fresh: SequenceLabels) -> SequenceLabels:
         """Make ``fresh`` (labels of the first len(fresh.sequence_labels) sequences) the current labels, renamed
@@ -497,7 +517,7 @@ class IncrementalGraph:
         if len(embeddings) != self.n_masks:
             raise ValueError(f"{len(embeddings)} embeddings for {self.n_masks} masks")
         return self.install_labels(partition_labels(embeddings, self.mask_sequence, self.n_sequences, n_categories,
-                                                    seed, n_init, method))
+                                                    seed, n_init, method, self.mid_level))
 
     # ------------------------------------------------------------ persistence
 
@@ -508,7 +528,7 @@ class IncrementalGraph:
                 "video_ids": self.video_ids, "fitted_masks": self._fitted_masks, "refits": self.refits,
                 "extra": extra or {}}
         empty = np.zeros(0)
-        arrays = {"features": self.features, "mask_sequence": self.mask_sequence, "lengths": self.mask_counts,
+        arrays = {"features": self.features, "mid_level": self.mid_level, "mask_sequence": self.mask_sequence, "lengths": self.mask_counts,
                   "cluster": self.cluster_ids,
                   "centroids": self._centroids if self._centroids is not None else empty,
                   "viewpoints": self.viewpoints,
@@ -539,6 +559,8 @@ class IncrementalGraph:
         graph._row = {s: i for i, s in enumerate(graph.sequence_ids)}
         if graph.sequence_ids:
             graph._features = GrowableRows(arrays["features"].shape[1:], np.float32, arrays["features"])
+            mid = arrays.get("mid_level", np.zeros((len(arrays["features"]), 0), np.float32))   # none before v3
+            graph._mid_level = GrowableRows(mid.shape[1:], np.float32, mid)
             graph._viewpoints = GrowableRows(arrays["viewpoints"].shape[1:], np.float32, arrays["viewpoints"])
             graph._mask_sequence = GrowableRows((), np.int64, arrays["mask_sequence"])
             graph._lengths = GrowableRows((), np.int64, arrays["lengths"])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from common.params import param, parse_lam, positive_int
+from common.params import non_negative_float, param, parse_lam, positive_int
 
 PLUS_NORMALIZATIONS = ("count", "fraction")      # see graph.shared_cluster_counts
 MINUS_REDUCTIONS = ("sum", "mean")               # see graph.viewpoint_distance
@@ -94,6 +94,12 @@ class PartitionParams:
                                   "category, and below ~7 the kNN graph falls apart into instances")
     graph_weight: float = param(0.0, help="beta in A = A_knn + beta W / max(W); 0: the kNN affinity alone (the "
                                           "graph already shaped Gamma; adding it moved ACC by under a point)")
+    mid_level_weight: float = param(
+        1.0, type=non_negative_float,
+        help="weight of the mid-level columns (the featurizer's pooled stage-4 map, common.descriptors) beside "
+             "Gamma (or Phi) in the partition, each part centred and scaled to unit mean squared norm; 0: Gamma "
+             "alone. 1 on the development sets (0.5 and 1.5 were worse on fruits360; README, \"Mid-level features "
+             "in the sequence partition\")")
     n_init: int = param(10, type=positive_int, help="k-means restarts on the spectral embedding")
     dense_partition_max_sequences: int = param(
         PARTITION_DENSE_MAX_SEQUENCES, type=positive_int,

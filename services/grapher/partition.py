@@ -192,12 +192,43 @@ def spectral_partition(affinity: np.ndarray | sparse.spmatrix, n_categories: int
     return KMeans(n_clusters=n_categories, n_init=n_init, random_state=seed).fit_predict(rows).astype(np.int64)
 
 
+def _unit_scaled(x: np.ndarray) -> np.ndarray:
+    """``x`` centred on its mean row and divided by the root of its rows' mean squared norm (float64)."""
+    x = np.asarray(x, dtype=np.float64)
+    x = x - x.mean(axis=0)
+    return x / max(float(np.sqrt(np.mean(np.sum(x * x, axis=1)))), 1e-12)
+
+
+def joint_embedding(embeddings: np.ndarray, mid_level: np.ndarray, weight: float = 1.0) -> np.ndarray:
+    """(n, d + m) float32 [u(embeddings), weight u(mid_level)], u centring a part and scaling it to unit mean
+    squared norm: each part weighs the same whatever its width and scale (Gamma's 128 columns, Phi's 1280, the
+    mid-level 112). Where ``mid_level`` has no column or ``weight`` is 0, ``embeddings`` unchanged.
+
+    Why: Gamma (trained to pull one object's views together) and Phi (the last layer, trained for ImageNet's
+    classes) both describe what the object is taken for; the mean of an earlier stage's map describes its parts
+    and surface, which separates similar categories that the last layer confuses. On fruits360 it raises the
+    leave-one-instance-out 1-NN accuracy of sequence descriptors from 68.2 (Phi) to 75.8 (README)."""
+    embeddings = check_features(embeddings, "embeddings")
+    mid_level = np.asarray(mid_level)
+    if mid_level.ndim != 2 or len(mid_level) != len(embeddings):
+        raise ValueError(f"mid_level must be (n_masks, m) with n_masks = {len(embeddings)}, got {mid_level.shape}")
+    if mid_level.shape[1] == 0 or weight == 0:
+        return embeddings
+    if not 0 < weight < np.inf:
+        raise ValueError(f"the mid-level weight must be finite and >= 0, got {weight!r}")
+    mid_level = check_features(mid_level, "mid_level")
+    return np.concatenate([_unit_scaled(embeddings), weight * _unit_scaled(mid_level)], axis=1).astype(np.float32)
+
+
 def sequence_partition(embeddings: np.ndarray, sequence_index: np.ndarray, n_categories: int, seed: int = 0,
-                       graph_weights: np.ndarray | None = None, params: PartitionParams = PartitionParams()
-                       ) -> np.ndarray:
+                       graph_weights: np.ndarray | None = None, params: PartitionParams = PartitionParams(),
+                       mid_level: np.ndarray | None = None) -> np.ndarray:
     """(n_masks,) category of every mask: its sequence's label from spectral clustering of the sequences.
 
-    ``embeddings`` (n_masks, d) are Gamma(Phi) (or Phi); ``graph_weights`` the
+    ``embeddings`` (n_masks, d) are Gamma(Phi) (or Phi); ``mid_level``
+    (n_masks, m) the featurizer's mid-level columns, joined to them with
+    params.mid_level_weight (:func:`joint_embedding`) where given;
+    ``graph_weights`` the
     sequence graph W (n_sequences, n_sequences; dense or sparse), used when
     params.graph_weight > 0. Up to params.dense_partition_max_sequences sequences the
     affinity is the dense :func:`knn_affinity` with a full eigendecomposition;
@@ -205,6 +236,8 @@ def sequence_partition(embeddings: np.ndarray, sequence_index: np.ndarray, n_cat
     only, so no n x n array is made.
     """
     sequence_index = np.asarray(sequence_index, dtype=np.int64)
+    if mid_level is not None:
+        embeddings = joint_embedding(embeddings, mid_level, params.mid_level_weight)
     z = sequence_descriptors(embeddings, sequence_index)
     dense = len(z) <= params.dense_partition_max_sequences
     affinity = knn_affinity(z, params.n_neighbors) if dense else sparse_knn_affinity(z, params.n_neighbors)

@@ -22,6 +22,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 
+from common.descriptors import split_mid_level
 from common.journal import Journal, JournalRecord
 from common.params import (KEEP, RESET, add_params, add_state_arguments, flags, param, params_from_args,
                            positive_int, resolve_saved_state, state_differences)
@@ -113,7 +114,8 @@ class TrainerWiring:
         message = decode_sequence(payload)
         if source:
             self.sequence_gaps.observe(source, sn)
-        if not self.trainer.store.add(message.sequence.sequence_id, message.features):
+        phi, _ = split_mid_level(message.features, message.extractor)    # Gamma is trained on Phi alone
+        if not self.trainer.store.add(message.sequence.sequence_id, phi):
             self.service.counters.drop("sequences", "already stored")
             return False
         if journal:

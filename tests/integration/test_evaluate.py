@@ -7,7 +7,7 @@ import pytest
 
 from common.recording import iter_recording
 from rws.cli import main
-from rws.evaluate import METHODS, MethodParams, NoMasksError, collect_masks, run_methods
+from rws.evaluate import METHODS, MaskSet, MethodParams, NoMasksError, collect_masks, run_methods
 from rws.testing import datasets as dataset_fixtures
 from services.featurizer.extractors import make_extractor
 from services.recorder.synth import generate, preset_config
@@ -168,6 +168,10 @@ def test_weighted_graph_beats_kmeans_end_to_end(tmp_path):
     generate(config, path)
     masks = collect_masks(iter_recording(path), "given", make_extractor("efficientnet-lite0"))
     assert len(masks.features) == 240 and len(masks.sequence_ids) == 24
+    # Phi and the mid-level columns the featurizer sends after it, apart; both kept by the cache file
+    assert masks.features.shape[1] == 1280 and masks.mid_level.shape == (240, 112)
+    masks.save(str(tmp_path / "masks.npz"))
+    np.testing.assert_array_equal(MaskSet.load(str(tmp_path / "masks.npz")).mid_level, masks.mid_level)
     scores, _, _ = run_methods(masks, 4, seeds=[0, 1], params=MethodParams(n_triplets=5000),
                                methods=["kmeans", "rws-weighted"])
     assert scores["rws-weighted"]["acc"]["mean"] > scores["kmeans"]["acc"]["mean"]

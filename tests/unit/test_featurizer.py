@@ -8,6 +8,7 @@ import torch
 from sklearn.datasets import load_sample_image
 from timm.data import ImageNetInfo
 
+from common.descriptors import split_mid_level
 from common.types import Frame, Segment
 from services.featurizer import (BACKGROUND_GREY, EfficientNetLite0Extractor, FeatureExtractor,
                                  HogColorExtractor, crop_segment, featurize, featurize_segments,
@@ -136,11 +137,29 @@ def _mixed_crops(photos) -> list[np.ndarray]:
 def test_lite0_features_shape_finite_deterministic(lite0, photos):
     crops = _mixed_crops(photos)
     first = lite0.extract(crops)
-    assert first.shape == (5, 1280) and first.dtype == np.float32
+    assert first.shape == (5, 1280 + 112) and first.dtype == np.float32
     assert np.isfinite(first).all()
-    assert (first >= 0).all()        # averaged ReLU6 activations
+    assert (first[:, :1280] >= 0).all()        # Phi: averaged ReLU6 activations
     np.testing.assert_array_equal(first, lite0.extract(crops))
-    assert lite0.extract([]).shape == (0, 1280)
+    assert lite0.extract([]).shape == (0, 1280 + 112)
+
+
+def test_lite0_columns_are_timms_pooled_features_then_stage_4s_mean(lite0, photos):
+    """Phi is what timm's own forward gives before the classifier; the last 112 columns are the mean over
+    the map of what timm's blocks[4] outputs, read here with a forward hook on timm's own forward pass."""
+    crops = _mixed_crops(photos)
+    taps = []
+    hook = lite0.model.blocks[4].register_forward_hook(lambda module, args, out: taps.append(out))
+    try:
+        with torch.inference_mode():
+            x = lite0._to_tensor(crops)
+            phi = lite0.model.forward_head(lite0.model.forward_features(x), pre_logits=True).numpy()
+    finally:
+        hook.remove()
+    assert taps[0].shape[1] == 112
+    phi_ours, mid_ours = split_mid_level(lite0.extract(crops), lite0.name)
+    np.testing.assert_allclose(phi_ours, phi, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(mid_ours, taps[0].mean(dim=(2, 3)).numpy(), atol=1e-5, rtol=0)
 
 
 def test_lite0_batching_does_not_change_features(lite0, photos):

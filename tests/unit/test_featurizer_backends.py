@@ -64,9 +64,9 @@ def test_preprocessing_without_torch_is_torchs_exactly(crops):
 def test_backend_features_agree_with_torch(backend, crops, torch_features, model_cache):
     extractor = EfficientNetLite0Extractor(batch_size=BATCH, num_threads=1, backend=backend,
                                            model_cache_dir=model_cache)
-    assert extractor.backend == backend and extractor.config == {"backend": backend}
+    assert extractor.backend == backend and extractor.config == {"mid_level_stage": 4, "backend": backend}
     features = extractor.extract(crops)
-    assert features.shape == (40, 1280) and features.dtype == np.float32
+    assert features.shape == (40, 1280 + 112) and features.dtype == np.float32
     max_diff, min_cosine = agreement(features, torch_features)
     assert max_diff <= MAX_ABS_DIFF and min_cosine >= MIN_COSINE, (max_diff, min_cosine)
     # one crop alone (a batch of one, as the live featurizer sees) gives the same vector as in its batch
@@ -123,7 +123,8 @@ def test_bf16_runs_in_bf16_and_stays_near_fp32(crops, torch_features, model_cach
                                            model_cache_dir=model_cache, precision="bf16")
     assert extractor.precision == "bf16"
     # a feature cache of its own, apart from plain bf16's (before the split)
-    assert extractor.config == {"backend": "openvino", "precision": "bf16", "bf16_split": backends.BF16_SPLIT_VERSION}
+    assert extractor.config == {"mid_level_stage": 4, "backend": "openvino", "precision": "bf16",
+                                "bf16_split": backends.BF16_SPLIT_VERSION}
     assert extractor.model_path.endswith(f"-bf16split{backends.BF16_SPLIT_VERSION}.onnx")
     max_diff, min_cosine = agreement(extractor.extract(crops), torch_features)
     # bf16 keeps 8 bits of mantissa: far from fp32's 1e-4 (so it did run in bf16), yet every crop's vector
@@ -240,7 +241,8 @@ def test_auto_is_the_fastest_installed_and_unknown_names_fail():
     assert backends.resolve_backend("torch") == "torch"
     with pytest.raises(ValueError, match="unknown backend"):
         backends.resolve_backend("tensorrt")
-    assert EfficientNetLite0Extractor().config == {}      # torch features keep their old cache key
+    # torch features key on the mid-level columns' stage alone (a changed stage must not reuse a cache)
+    assert EfficientNetLite0Extractor().config == {"mid_level_stage": 4}
 
 
 def test_backend_parameter_builds_the_extractor(model_cache):

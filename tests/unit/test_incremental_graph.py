@@ -13,6 +13,7 @@ from services.grapher.builder import GraphParams, build_graph
 from services.grapher.graph import (auto_lambda_sparse, cluster_histograms, combine_sparse, shared_cluster_counts,
                                     sparse_pair_graph, viewpoint_distance)
 from services.grapher.incremental import IncrementalGraph
+from services.grapher.labels import label_masks
 from services.grapher.queries import parse_parameters, select_rows
 from services.recorder.pacing import Pacer, parse_rate
 from services.tracker.live import LiveTracker, LiveTrackParams
@@ -435,3 +436,41 @@ def test_the_kept_sparse_graph_equals_one_formed_from_every_pair_after_each_add(
             assert np.array_equal(got.data, want.data)
         assert kept.lam == auto_lambda_sparse(plus, minus, SPARSE.target_degree)
         assert (kept.weights != combine_sparse(plus, minus, kept.lam)).nnz == 0
+
+
+def test_mid_level_columns_are_kept_beside_the_graph_and_read_by_the_partition(tmp_path):
+    items = sequences()
+    rng = np.random.default_rng(4)
+    mids = [rng.normal(size=(len(f), 3)).astype(np.float32) for *_, f in items]
+    with_mid = [(*item, mid) for item, mid in zip(items, mids)]
+    graph, plain = incremental(with_mid), incremental(items)
+    # the graph is Phi's alone: the same as without the mid-level columns
+    assert graph.dim == 8 and np.array_equal(graph.similarity, plain.similarity)
+    assert np.array_equal(graph.distance, plain.distance) and plain.mid_level.shape == (plain.n_masks, 0)
+    np.testing.assert_array_equal(graph.mid_level, np.concatenate(mids))
+    assert np.array_equal(graph.label_inputs().mid_level, graph.mid_level)
+    # the labels are the offline seam's on the embeddings joined with those columns
+    labels = graph.relabel(graph.features, 3, seed=0).mask_labels
+    expected = label_masks(graph.features, graph.mask_sequence, 3, 0, mid_level=np.concatenate(mids))
+    assert _same_partition(labels, expected)
+    # a sequence with other mid-level columns (or none, once the graph has some) is refused
+    sid, cam, vid, f = sequences(1, seed=9)[0]
+    with pytest.raises(ValueError, match="mid-level columns"):
+        graph.add([("new", cam, vid, f, np.zeros((len(f), 2), np.float32))])
+    with pytest.raises(ValueError, match="mid-level columns"):
+        graph.add([("new", cam, vid, f)])
+    with pytest.raises(ValueError, match="NaN"):
+        graph.add([("new", cam, vid, f, np.full((len(f), 3), np.nan, np.float32))])
+    # persisted with the rest; a state written before them (version 2, no such array) reads as none
+    graph.save(str(tmp_path / "g.npz"))
+    back, _ = IncrementalGraph.load(str(tmp_path / "g.npz"))
+    np.testing.assert_array_equal(back.mid_level, graph.mid_level)
+    with np.load(str(tmp_path / "g.npz")) as z:
+        old = {k: z[k] for k in z.files if k != "mid_level"}
+    np.savez(str(tmp_path / "old.npz"), **old)
+    assert IncrementalGraph.load(str(tmp_path / "old.npz"))[0].mid_level.shape == (graph.n_masks, 0)
+
+
+def _same_partition(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return all(len(set(b[a == v])) == 1 for v in set(a)) and len(set(a)) == len(set(b))

@@ -6,6 +6,8 @@ from dataclasses import replace
 
 from rws.evaluate import (MATCHING_METHODS, METHODS, MaskSet, MethodParams, build_graph, matching_scores, method_labels,
                           run_methods)
+from services.grapher.labels import label_masks
+from services.grapher.partition import joint_embedding
 from services.trainer.projection import TrainParams
 
 FAST = MethodParams(n_triplets=600, train=TrainParams(epochs=1))
@@ -91,3 +93,31 @@ def test_matching_scores_are_f_half_in_unit_interval():
         assert 0.0 <= scores[method]["f_beta"] <= 1.0
     # sequences of one instance are nearest to each other: viewpoint matching separates categories
     assert scores["viewpoint-matching"]["f_beta"] > 0.9
+
+
+def test_ours_and_the_feature_partition_read_the_mid_level_columns(tmp_path):
+    masks = blob_masks()
+    rng = np.random.default_rng(2)
+    masks.mid_level = rng.normal(0, 1, (len(masks.features), 4)).astype(np.float32)
+    params = MethodParams(n_triplets=2000)
+    graph = build_graph(masks.features, masks.sequence_index, params.graph, seed=0)
+    binary = graph.with_binary(True, params.graph.horizon)
+    # the partition of Phi (or of Gamma, for ours) joined with the mask set's mid-level columns
+    got = method_labels("features-sequence-spectral", masks, graph, binary, 3, params, 0)
+    np.testing.assert_array_equal(got, label_masks(joint_embedding(masks.features, masks.mid_level),
+                                                   masks.sequence_index, 3, 0, partition=params.partition))
+    trained = {}
+    ours = method_labels("rws-sequence-spectral", masks, graph, binary, 3, params, 0, trained)
+    gamma = next(iter(trained.values()))
+    np.testing.assert_array_equal(ours, label_masks(joint_embedding(gamma, masks.mid_level), masks.sequence_index,
+                                                    3, 0, partition=params.partition))
+    # a mask set without mid-level columns has none (m = 0)
+    assert blob_masks().mid_level.shape == (len(masks.features), 0)
+    # saved and loaded with the masks; a cache file written before them reads as none
+    masks.save(str(tmp_path / "m.npz"))
+    np.testing.assert_array_equal(MaskSet.load(str(tmp_path / "m.npz")).mid_level, masks.mid_level)
+    with np.load(str(tmp_path / "m.npz")) as z:
+        np.savez(str(tmp_path / "old.npz"), **{k: z[k] for k in z.files if k != "mid_level"})
+    assert MaskSet.load(str(tmp_path / "old.npz")).mid_level.shape == (len(masks.features), 0)
+    with pytest.raises(ValueError, match="mid-level rows"):
+        replace(masks, mid_level=masks.mid_level[:3])

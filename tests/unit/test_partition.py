@@ -1,8 +1,9 @@
 import numpy as np
 import pytest
 
-from services.grapher.partition import (PartitionParams, clustering_stability, estimate_categories, most_stable_count,
-                                        knn_affinity, sequence_descriptors, sequence_partition,
+from common.descriptors import split_mid_level
+from services.grapher.partition import (PartitionParams, clustering_stability, estimate_categories, joint_embedding,
+                                        knn_affinity, most_stable_count, sequence_descriptors, sequence_partition,
                                         spectral_embedding, spectral_partition)
 
 
@@ -171,3 +172,46 @@ def test_the_largest_count_within_half_a_standard_error_of_the_most_stable_is_ch
     assert most_stable_count(runs) == 5
     # perfectly stable candidates have no error: the largest of those the smoothing leaves perfect wins
     assert most_stable_count({3: np.ones(4), 4: np.ones(4), 5: np.ones(4), 6: np.full(4, .5)}) == 4
+
+
+def test_joint_embedding_by_hand():
+    embeddings = np.array([[0.0], [2.0]], np.float32)        # centred: -1, 1; mean squared norm 1
+    mid = np.array([[0.0, 3.0], [4.0, 3.0]], np.float32)    # centred: (-2, 0), (2, 0); mean squared norm 4
+    np.testing.assert_allclose(joint_embedding(embeddings, mid, 0.5), [[-1.0, -0.5, 0.0], [1.0, 0.5, 0.0]])
+    # no mid-level column, or a weight of 0: the embeddings as they are
+    np.testing.assert_array_equal(joint_embedding(embeddings, mid[:, :0]), embeddings)
+    np.testing.assert_array_equal(joint_embedding(embeddings, mid, 0.0), embeddings)
+    with pytest.raises(ValueError, match="weight"):
+        joint_embedding(embeddings, mid, -1.0)
+    with pytest.raises(ValueError, match="n_masks = 2"):
+        joint_embedding(embeddings, mid[:1])
+    with pytest.raises(ValueError, match="NaN"):
+        joint_embedding(embeddings, np.array([[np.nan], [1.0]]))
+
+
+def test_the_partition_reads_the_mid_level_columns_where_the_embeddings_carry_no_category():
+    # the embeddings are noise around one point; the mid-level columns hold two categories of 10 sequences
+    rng = np.random.default_rng(3)
+    seq = np.repeat(np.arange(20), 10)
+    category = (seq >= 10).astype(np.int64)
+    embeddings = rng.normal(0, 1, (200, 6)).astype(np.float32) + 5.0
+    mid = (rng.normal(0, 0.3, (200, 3)) + 2.0 * category[:, None]).astype(np.float32)
+    joined = sequence_partition(embeddings, seq, 2, seed=0, params=PartitionParams(n_neighbors=5), mid_level=mid)
+    assert _same_partition(joined, category)
+    alone = sequence_partition(embeddings, seq, 2, seed=0, params=PartitionParams(n_neighbors=5, mid_level_weight=0),
+                               mid_level=mid)
+    assert not _same_partition(alone, category)
+    np.testing.assert_array_equal(alone, sequence_partition(embeddings, seq, 2, seed=0,
+                                                            params=PartitionParams(n_neighbors=5)))
+
+
+def test_split_mid_level_follows_the_extractors_layout():
+    lite0 = np.arange(2 * 1392, dtype=np.float32).reshape(2, 1392)
+    phi, mid = split_mid_level(lite0, "efficientnet-lite0")
+    assert phi.shape == (2, 1280) and mid.shape == (2, 112) and mid[0, 0] == 1280.0
+    phi, mid = split_mid_level(lite0[:, :1280], "efficientnet-lite0")     # from before the mid-level columns
+    assert phi.shape == (2, 1280) and mid.shape == (2, 0)
+    phi, mid = split_mid_level(lite0[:, :77], "hog-color")                # an extractor with none
+    assert phi.shape == (2, 77) and mid.shape == (2, 0)
+    with pytest.raises(ValueError, match="not 1300"):
+        split_mid_level(lite0[:, :1300], "efficientnet-lite0")
