@@ -243,3 +243,27 @@ def test_k_is_estimated_in_the_refresh_as_before(tmp_path, gate, monkeypatch):
     finish(wiring)
     wiring.tick()
     assert wiring._estimate == (4, 30, False) and len(seen) == 2
+
+
+def test_the_grapher_keeps_the_cnns_mid_level_columns_apart_from_phi(tmp_path):
+    """Sequences of the CNN extractor carry Phi then the mid-level columns (common.descriptors): the graph is built
+    on Phi, the columns are kept for the partition, and a width that fits no layout is refused by name."""
+    rng = np.random.default_rng(7)
+    wiring = wiring_at(tmp_path)
+    mids = []
+    for sn in range(3):
+        phi = (rng.normal(size=(4, 1280)) + 4 * sn).astype(np.float32)
+        mid = rng.normal(size=(4, 112)).astype(np.float32)
+        mids.append(mid)
+        segments = [Segment("v0", f, (0, 0, 2, 2), np.ones((2, 2), bool)) for f in range(4)]
+        message = ClosedSequence("cam0", Sequence(f"v0/{sn}", "v0", segments), np.concatenate([phi, mid], axis=1),
+                                 "efficientnet-lite0")
+        wiring.on_sequence(Received("test/sequences/cam0", encode_sequence(message), None, "tracker", sn, 0))
+    assert wiring.graph.dim == 1280 and wiring.graph.n_sequences == 3
+    np.testing.assert_array_equal(wiring.graph.label_inputs().mid_level, np.concatenate(mids))
+    segments = [Segment("v1", 0, (0, 0, 2, 2), np.ones((2, 2), bool))]
+    odd = ClosedSequence("cam0", Sequence("v1/0", "v1", segments), np.zeros((1, 1300), np.float32),
+                         "efficientnet-lite0")
+    with pytest.raises(ValueError, match="not 1300"):
+        wiring.on_sequence(Received("test/sequences/cam0", encode_sequence(odd), None, "tracker", 3, 0))
+    assert wiring.graph.n_sequences == 3
