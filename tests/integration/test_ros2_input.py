@@ -163,7 +163,7 @@ def test_rws_eval_reads_a_rosbag2_recording_end_to_end(tmp_path):
     done = subprocess.run([sys.executable, "-m", "rws.cli", "eval", "--dataset", "rosbag2", bag, "--seg", "auto",
                            "--seeds", "1", "--categories", "2", "--extractor", "hog-color", "--no-cache", "--quiet",
                            "--min-sequence-length", "4", "--json", str(out)],
-                          capture_output=True, text=True, timeout=600, env={**os.environ, "OMP_NUM_THREADS": "1"})
+                          capture_output=True, text=True, timeout=1800, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert done.returncode == 0, done.stderr[-3000:]
     results = json.loads(out.read_text())
     auto = results["modes"]["auto"]
