@@ -154,11 +154,12 @@ def print_tables(results: dict) -> None:
             print(f"no ground truth to score against; {METHOD_TITLES[DEFAULT_METHOD]} found {len(found)} "
                   f"categories of {', '.join(map(str, found))} masks (per sequence in the --json output)")
             continue
-        print(f"Table I: {'method':33s} {'ACC %':>14s} {'ARI':>14s} {'NMI':>14s}")
+        width = max(len(METHOD_TITLES[m]) for m in METHODS)   # the column fits the longest title
+        print(f"{'Table I: method':{width}s} {'ACC %':>14s} {'ARI':>14s} {'NMI':>14s}")
         for m in METHODS:
             s = r["methods"].get(m)
             if s is not None:
-                print(f"{METHOD_TITLES[m]:42s} " + " ".join(
+                print(f"{METHOD_TITLES[m]:{width}s} " + " ".join(
                     format_summary(s[k], 1 if k == "acc" else 3).rjust(14) for k in ("acc", "ari", "nmi")))
         print("Table II (best f_0.5): " + ", ".join(
             f"{MATCHING_TITLES[m]} {r['matching'][m]['f_beta']:.3f}" for m in MATCHING_METHODS))
