@@ -2,13 +2,16 @@
 
 Every message is a msgpack map with ``schema`` (a name such as ``rws.frame``)
 and ``version`` (an int). numpy arrays travel as maps that carry their dtype
-and shape: ``{"dtype": "uint16", "shape": [240, 320], "data": <bytes>}``, or
-as a lossless PNG / lossy JPEG image (``{"codec": "png", "data": <bytes>}``)
-where size matters more than speed.
+and shape: ``{"dtype": "uint16", "shape": [240, 320], "data": <bytes>}``, as
+those bytes compressed by zstd (``{"codec": "zstd", ...}``: lossless, for depth
+images and instance masks), or as a lossless PNG / lossy JPEG image
+(``{"codec": "png", "data": <bytes>}``).
 
 Everything read here may come from a hostile or broken sender, so decoding is
 bounded before anything is allocated: a raw array's declared shape times its
-itemsize must equal the bytes it carries, and a PNG / JPEG image's width,
+itemsize must equal the bytes it carries, a zstd array's frame must declare
+exactly that many bytes (at most :data:`MAX_ZSTD_BYTES`) and hold nothing
+else, and a PNG / JPEG image's width,
 height, channels and bit depth are read from its header (PNG IHDR, JPEG SOF)
 and checked against the declared shape and dtype, and against
 :data:`MAX_IMAGE_PIXELS`, before ``cv2.imdecode`` runs. Each
@@ -23,6 +26,7 @@ from typing import Any
 import cv2
 import msgpack
 import numpy as np
+import zstandard
 
 SCHEMA_VERSION = 1
 
@@ -35,6 +39,12 @@ _ALLOWED_DTYPES = {"uint8", "uint16", "int8", "int16", "int32", "int64", "float3
 # "decompression bomb") is rejected without allocating its pixels: a decoded
 # image then takes at most 4096 * 4096 * 4 channels * 2 bytes = 128 MiB.
 MAX_IMAGE_PIXELS = 4096 * 4096
+# zstd level of packed arrays: level 1 compresses a 320x240 depth image (150 kB) to 69 kB in 1.2 ms and
+# decodes it in 0.6 ms, where PNG took 5.4 ms and 1.9 ms for 52 kB (README, "Depth on the wire")
+ZSTD_LEVEL = 1
+# Largest array a zstd field may declare, in bytes: as much as the largest image a PNG may decode to (see
+# above), so that a few bytes declaring gigabytes are rejected before anything is allocated.
+MAX_ZSTD_BYTES = MAX_IMAGE_PIXELS * 4 * 2
 # Frame indices lie in [0, MAX_INDEX): 2^31 frames is 2.27 years of a 30 fps
 # camera (2^31 / 30 / 86400 / 365), so no real video reaches it, and every
 # index fits an int32 and an int64 difference without overflow.
@@ -81,11 +91,14 @@ def _short(value: Any, limit: int = 60) -> str:
 
 
 def pack_array(array: np.ndarray, codec: str = "raw", jpeg_quality: int = 95) -> dict:
-    """Encode an array; ``codec`` is ``raw``, ``png`` (lossless) or ``jpeg``."""
+    """Encode an array; ``codec`` is ``raw``, ``zstd``, ``png`` (both lossless) or ``jpeg``."""
     array = np.asarray(array)
     if codec == "raw":
         return {"dtype": array.dtype.name, "shape": list(array.shape),
                 "data": np.ascontiguousarray(array).tobytes()}
+    if codec == "zstd":   # the frame records its content size, which unpack_array checks before decompressing
+        data = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compress(np.ascontiguousarray(array).tobytes())
+        return {"codec": codec, "dtype": array.dtype.name, "shape": list(array.shape), "data": data}
     image = array
     if image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
@@ -94,7 +107,7 @@ def pack_array(array: np.ndarray, codec: str = "raw", jpeg_quality: int = 95) ->
     elif codec == "jpeg":
         ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
     else:
-        raise ValueError(f"unknown array codec {codec!r}; use raw, png or jpeg")
+        raise ValueError(f"unknown array codec {codec!r}; use raw, zstd, png or jpeg")
     if not ok:
         raise ValueError(f"OpenCV could not encode a {array.dtype} array of shape {array.shape} as {codec}")
     return {"codec": codec, "dtype": array.dtype.name, "shape": list(array.shape), "data": buf.tobytes()}
@@ -167,8 +180,9 @@ def unpack_array(obj: Any, name: str = "array", expect_ndim: int | None = None,
 
     Nothing is allocated before the declared shape is known to fit: a raw
     array's bytes must be exactly shape x itemsize (the result is a view of
-    them), and an image's header must agree with the declared shape and dtype
-    and stay within :data:`MAX_IMAGE_PIXELS` before it is decoded.
+    them), a zstd frame must declare that many bytes, and an image's header
+    must agree with the declared shape and dtype and stay within
+    :data:`MAX_IMAGE_PIXELS` before it is decoded.
     """
     if not isinstance(obj, dict) or "data" not in obj or "dtype" not in obj or "shape" not in obj:
         raise MessageError(f"{name}: expected a map with dtype, shape and data", BAD_ARRAY)
@@ -192,6 +206,8 @@ def unpack_array(obj: Any, name: str = "array", expect_ndim: int | None = None,
             raise MessageError(f"{name}: {len(data)} bytes do not fill shape {shape} of {dtype} ({expected} bytes)",
                                BAD_ARRAY)
         return np.frombuffer(data, dtype=dtype).reshape(shape)
+    if codec == "zstd":
+        return _unzstd(data, dtype, shape, name)
     if codec not in ("png", "jpeg"):
         raise MessageError(f"{name}: unknown codec {_short(codec)}", BAD_ARRAY)
     # the header first: nothing is decoded (or allocated) for an image that is too large or not as declared
@@ -266,3 +282,27 @@ def require_index(message: dict, key: str, schema: str) -> int:
 def require_count(message: dict, key: str, schema: str) -> int:
     """A count: an int >= 0."""
     return require_int(message, key, schema, 0)
+
+
+def _unzstd(data: bytes, dtype: str, shape: list[int], name: str) -> np.ndarray:
+    """The array a zstd field holds: its one frame must declare exactly shape x itemsize bytes, at most
+    :data:`MAX_ZSTD_BYTES`, before it is decompressed (into no more than that), and nothing may follow it."""
+    expected = math.prod(shape) * np.dtype(dtype).itemsize
+    if expected > MAX_ZSTD_BYTES:
+        raise MessageError(f"{name}: shape {shape} of {dtype} is {expected} bytes, more than the "
+                           f"{MAX_ZSTD_BYTES} a zstd array may hold", BAD_ARRAY)
+    try:
+        declared = zstandard.frame_content_size(data)
+    except zstandard.ZstdError:
+        raise MessageError(f"{name}: not a zstd frame", BAD_ARRAY) from None
+    if declared != expected:
+        said = "no size" if declared < 0 else f"{declared} bytes"
+        raise MessageError(f"{name}: the zstd frame declares {said}, shape {shape} of {dtype} needs {expected}",
+                           BAD_ARRAY)
+    try:
+        raw = zstandard.ZstdDecompressor().decompress(data, max_output_size=expected, allow_extra_data=False)
+    except zstandard.ZstdError as exc:
+        raise MessageError(f"{name}: the zstd frame does not decompress ({_short(str(exc))})", BAD_ARRAY) from None
+    if len(raw) != expected:
+        raise MessageError(f"{name}: the zstd frame held {len(raw)} bytes, not {expected}", BAD_ARRAY)
+    return np.frombuffer(raw, dtype=dtype).reshape(shape)

@@ -15,15 +15,16 @@ FRAME_SCHEMA = "rws.frame"
 GROUND_TRUTH_SCHEMA = "rws.ground_truth"
 
 
-def encode_frame(frame: Frame, color_codec: str = "jpeg") -> bytes:
-    """A camera frame; colour is JPEG (quality 95) by default, depth lossless PNG."""
+def encode_frame(frame: Frame, color_codec: str = "jpeg", depth_codec: str = "zstd") -> bytes:
+    """A camera frame; colour is JPEG (quality 95) by default, depth lossless (zstd by default: a quarter of
+    PNG's cost to encode and decode, for a third more bytes; README, "Depth on the wire")."""
     body = {
         "video_id": frame.video_id,
         "index": int(frame.index),
         "timestamp_ns": int(frame.timestamp_ns),
         "camera_id": frame.camera_id,
         "color": pack_array(frame.color, color_codec),
-        "depth_mm": None if frame.depth_mm is None else pack_array(frame.depth_mm, "png"),
+        "depth_mm": None if frame.depth_mm is None else pack_array(frame.depth_mm, depth_codec),
         "intrinsics": None if frame.intrinsics is None else frame.intrinsics.as_dict(),
     }
     return encode(FRAME_SCHEMA, body)
@@ -63,7 +64,7 @@ def encode_ground_truth(gt: GroundTruth) -> bytes:
     body = {
         "video_id": gt.video_id,
         "index": int(gt.index),
-        "instance_mask": pack_array(gt.instance_mask.astype(np.uint16), "png"),
+        "instance_mask": pack_array(gt.instance_mask.astype(np.uint16), "zstd"),
         "instance_category": [[int(k), int(v)] for k, v in sorted(gt.instance_category.items())],
     }
     return encode(GROUND_TRUTH_SCHEMA, body)

@@ -85,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also publish ground truth (for evaluation clients) when the source has it")
     p.add_argument("--color-codec", choices=["raw", "png", "jpeg"], default="raw",
                    help="colour encoding on the wire (default raw: exact pixels, no encoding cost)")
+    p.add_argument("--depth-codec", choices=["zstd", "png", "raw"], default="zstd",
+                   help="depth encoding on the wire, all lossless (default zstd: a quarter of png's cost)")
     p.add_argument("--record", metavar="OUT.mcap", help="also write what is streamed into this MCAP file")
     p.add_argument("--wait-for-subscriber", type=float, default=30.0,
                    help="seconds to wait for someone to subscribe to frames before streaming (default 30)")
@@ -188,7 +190,7 @@ class Streamer:
 
     def _send(self, frame: Frame, truth: GroundTruth | None, camera: str, position: int,
               capture: Capture | None) -> None:
-        payload = encode_frame(frame, self.args.color_codec)
+        payload = encode_frame(frame, self.args.color_codec, self.args.depth_codec)
         if self.args.rate == "max":
             with self._lock:
                 self._positions[(camera, frame.video_id, frame.index)] = position

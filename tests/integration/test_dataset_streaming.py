@@ -69,10 +69,9 @@ def test_rws_record_writes_a_rosbag2_bag_that_reads_back_frame_for_frame(pipelin
 
     with Reader(bag) as reader:
         topics = {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
-    # the data set's colour travels raw (an Image), its depth as a png (image_transport's compressedDepth)
+    # the data set's colour travels raw, its depth as zstd: both become Images (rgb8, 16UC1)
     assert topics == {"/desk_cam/color/image_raw": ("sensor_msgs/msg/Image", 6),
-                      "/desk_cam/aligned_depth_to_color/image_raw/compressedDepth":
-                          ("sensor_msgs/msg/CompressedImage", 6),
+                      "/desk_cam/aligned_depth_to_color/image_raw": ("sensor_msgs/msg/Image", 6),
                       "/desk_cam/color/camera_info": ("sensor_msgs/msg/CameraInfo", 6)}
     got = [frame for frame, _ in open_dataset("rosbag2", bag).iter_frames()]
     assert len(got) == 6     # the bag is one stream: its frames in the order they were recorded

@@ -62,7 +62,7 @@ def _valid_payloads() -> dict[str, tuple]:
     table = LabelTable(3, 10.0, 2, ["a", "b"], ["c0", "c1"], ["v", "w"], np.array([1, 0]), np.array([2, 1]),
                        np.array([1, 1, 0]), 2)
     gt = GroundTruth("v", 3, np.arange(192, dtype=np.uint16).reshape(12, 16), {1: 2, 5: 0})
-    frames = [encode_frame(frame, "jpeg"), encode_frame(frame, "png"), encode_frame(frame, "raw"),
+    frames = [encode_frame(frame, "jpeg"), encode_frame(frame, "png", "png"), encode_frame(frame, "raw", "raw"),
               encode_frame(bare, "jpeg")]
     return {
         "decode_frame": (decode_frame, FRAME_SCHEMA, frames),
@@ -122,7 +122,7 @@ EXTREME_INTS = st.sampled_from([0, 1, -1, 2, 3, 255, 256, 65535, 2 ** 31 - 1, 2 
                                 2 ** 53 + 1, 2 ** 63 - 1, -2 ** 63, 2 ** 64 - 1])
 SCALARS = (st.none() | st.booleans() | st.integers(-2 ** 63, 2 ** 64 - 1) | EXTREME_INTS
            | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=12) | st.binary(max_size=48)
-           | st.sampled_from(["uint8", "uint16", "int32", "int64", "float32", "float64", "bool", "raw", "png", "jpeg"]))
+           | st.sampled_from(["uint8", "uint16", "int32", "int64", "float32", "float64", "bool", "raw", "zstd", "png", "jpeg"]))
 VALUES = st.recursive(SCALARS, lambda inner: st.lists(inner, max_size=4)
                       | st.dictionaries(st.text(max_size=8) | st.integers(-5, 5), inner, max_size=4),
                       max_leaves=6)

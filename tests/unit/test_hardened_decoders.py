@@ -3,6 +3,7 @@
 - image headers (PNG IHDR, JPEG SOF) are checked against the declared shape
   and MAX_IMAGE_PIXELS before cv2.imdecode runs;
 - raw arrays: declared shape x itemsize must match the bytes, before anything is allocated;
+- zstd arrays: the frame's declared content size must be that many bytes, bounded, with nothing after it;
 - frame indices lie in [0, 2^31), counts are >= 0; FrameGaps and SourceGaps
   do not count absurd gaps when a sender jumps far ahead;
 - StreamCounters counts rejects by a fixed set of categories, whatever text a sender chooses.
@@ -160,6 +161,55 @@ def test_raw_arrays_are_bounded_by_their_bytes_before_allocating():
     assert err.value.reason == BAD_ARRAY
     view = unpack_array({"dtype": "uint16", "shape": [2, 3], "data": bytes(12)})
     assert view.shape == (2, 3) and view.dtype == np.uint16
+
+
+def test_zstd_arrays_round_trip_and_frames_and_ground_truth_use_them():
+    f = small_frame()
+    for array in (f.depth_mm, np.arange(24, dtype=np.int64).reshape(2, 3, 4), np.zeros((0, 5), np.float32)):
+        packed = pack_array(array, "zstd")
+        assert packed["codec"] == "zstd"
+        back = unpack_array(packed)
+        assert back.dtype == array.dtype and np.array_equal(back, array)
+    frame = msgpack.unpackb(encode_frame(f), raw=False)
+    assert frame["depth_mm"]["codec"] == "zstd"
+    assert np.array_equal(decode_frame(encode_frame(f)).depth_mm, f.depth_mm)
+    assert np.array_equal(decode_frame(encode_frame(f, depth_codec="png")).depth_mm, f.depth_mm)   # older recordings
+    truth = GroundTruth("v", 3, np.arange(24 * 32, dtype=np.uint16).reshape(24, 32) % 7, {1: 2})
+    assert msgpack.unpackb(encode_ground_truth(truth), raw=False)["instance_mask"]["codec"] == "zstd"
+    assert np.array_equal(decode_ground_truth(encode_ground_truth(truth)).instance_mask, truth.instance_mask)
+
+
+def zstd_field(array: np.ndarray, **changes) -> dict:
+    return {**pack_array(array, "zstd"), **changes}
+
+
+def test_zstd_arrays_are_bounded_before_decompressing():
+    import zstandard
+    # 40 kB of zeros compress to a few bytes; declared as a 16 GB array, or frame and shape disagreeing
+    zeros = np.zeros((100, 100), np.float32)
+    assert peak_allocation(lambda: unpack_array(zstd_field(zeros, shape=[2 ** 16, 2 ** 16]))) < 1_000_000
+    bomb = zstandard.ZstdCompressor(level=1).compress(bytes(2 ** 28))          # 256 MB of zeros in a few kB
+    assert len(bomb) < 100_000
+    assert peak_allocation(lambda: unpack_array({"codec": "zstd", "dtype": "uint8", "shape": [2 ** 28],
+                                                 "data": bomb})) < 1_000_000
+    too_small = {"codec": "zstd", "dtype": "uint8", "shape": [1000], "data": bomb}   # frame says 256 MB
+    assert peak_allocation(lambda: unpack_array(too_small)) < 1_000_000
+    unsized = zstandard.ZstdCompressor(level=1, write_content_size=False).compress(bytes(400))
+    cases = [
+        (zstd_field(zeros, shape=[2 ** 16, 2 ** 16]), "more than"),
+        (zstd_field(zeros, shape=[100, 99]), "declares 40000 bytes"),
+        ({"codec": "zstd", "dtype": "uint8", "shape": [400], "data": unsized}, "declares no size"),
+        ({"codec": "zstd", "dtype": "uint8", "shape": [4], "data": b"not zstd"}, "not a zstd frame"),
+        (zstd_field(zeros, data=pack_array(zeros, "zstd")["data"] + b"tail"), "does not decompress"),
+        (zstd_field(zeros, data=pack_array(zeros, "zstd")["data"][:-2]), "does not decompress"),
+    ]
+    for packed, match in cases:
+        with pytest.raises(MessageError, match=match) as err:
+            unpack_array(packed, "depth")
+        assert err.value.reason == BAD_ARRAY and "depth" in str(err.value)
+    frame = repack(encode_frame(small_frame()), depth_mm=zstd_field(np.zeros((24, 32), np.uint16), shape=[24, 31]))
+    with pytest.raises(MessageError, match="rws.frame.depth_mm"):
+        decode_frame(frame)
 
 
 # ------------------------------------------------------------------ indices and counts

@@ -22,20 +22,22 @@ def a_frame(index: int = 3, camera: str = "cam0") -> Frame:
                  depth_mm=depth, camera_id=camera, intrinsics=INTRINSICS)
 
 
+@pytest.mark.parametrize("depth_codec", ["zstd", "png", "raw"])
 @pytest.mark.parametrize("codec", ["jpeg", "png", "raw"])
-def test_a_frame_becomes_colour_depth_and_camera_info_with_the_same_pixels(codec):
-    payload = encode_frame(a_frame(), color_codec=codec)
+def test_a_frame_becomes_colour_depth_and_camera_info_with_the_same_pixels(codec, depth_codec):
+    payload = encode_frame(a_frame(), color_codec=codec, depth_codec=depth_codec)
     want = decode_frame(payload)           # what the pipeline decodes (a JPEG's pixels, not the original)
     messages = {topic: (msgtype, stamp, raw) for topic, msgtype, stamp, raw in frame_messages(payload)}
     color_topic = "/cam0/color/image_raw" + ("" if codec == "raw" else "/compressed")
-    assert set(messages) == {color_topic, "/cam0/aligned_depth_to_color/image_raw/compressedDepth",
-                             "/cam0/color/camera_info"}
+    # a PNG depth goes in byte for byte as image_transport's compressedDepth; any other as a raw 16UC1 Image
+    depth_topic = "/cam0/aligned_depth_to_color/image_raw" + ("/compressedDepth" if depth_codec == "png" else "")
+    assert set(messages) == {color_topic, depth_topic, "/cam0/color/camera_info"}
     msgtype, stamp, raw = messages[color_topic]
     assert stamp == 1_700_000_000_123_456_792
     message = decode.deserialize(raw, msgtype)
     assert (message.header.stamp.sec, message.header.stamp.nanosec) == (1_700_000_000, 123_456_792)
     assert np.array_equal(decode.decode_color(message, msgtype), want.color)
-    msgtype, _, raw = messages["/cam0/aligned_depth_to_color/image_raw/compressedDepth"]
+    msgtype, _, raw = messages[depth_topic]
     assert np.array_equal(decode.decode_depth(decode.deserialize(raw, msgtype), msgtype), want.depth_mm)
     msgtype, _, raw = messages["/cam0/color/camera_info"]
     info = decode.deserialize(raw, msgtype)
