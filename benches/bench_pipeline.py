@@ -14,7 +14,8 @@
    accepts). Sustained frames/s come from the tracker's track updates;
    per-stage latency (queueing, processing, the wire) from the traces that
    ride along each frame; busy time per process from the status replies, and
-   the CPU seconds each process used while the frames streamed (/proc).
+   the CPU seconds each process used while the frames streamed (/proc; the
+   recorder's from its first frame back to its last).
 4. Losses: features, sequences and triplets published versus received, after
    the stream settled; sequence ids seen on the wire versus labelled.
 5. With ``--offline``: once training settled, the live labels (masks=true)
@@ -182,16 +183,23 @@ def run_pipeline(recording: str, args, folder: str, seed: int) -> dict:
         processes.start("recorder", SERVICE_MODULES["recorder"], client("recorder") + [
             "--recording", recording, "--rate", "max", "--window", str(args.window), *camera])
         n_frames = sum(1 for _ in iter_recording(recording, with_ground_truth=False))
+        recorder_pid = processes.children["recorder"].pid
+        recorder_from = None    # the recorder's CPU once the first frame came back (its start-up left out)
         while len(tracks) < n_frames and "recorder" not in dict(processes.exited()):
+            if recorder_from is None and tracks:
+                recorder_from = cpu_seconds(recorder_pid)
             time.sleep(0.2)
+        recorder_cpu = cpu_seconds(recorder_pid) - (recorder_from if recorder_from is not None else float("nan"))
         while "recorder" not in dict(processes.exited()):
             time.sleep(0.2)
         stream_s = time.monotonic() - started
         # CPU each process used while the frames streamed (the busy times below are wall time, preemption
-        # included); the recorder has exited by now and is not counted
+        # included); the recorder's from its first frame back to its last, read before it exits
         stream_cpu = {name: cpu_seconds(child.pid) - cpu_before[name]
                       for name, child in processes.children.items() if name in cpu_before and child.poll() is None}
         stream_cpu["bench"] = time.process_time() - cpu_before["bench"]
+        if np.isfinite(recorder_cpu):
+            stream_cpu["recorder"] = recorder_cpu
         # settle: the grapher sends one fresh batch on the final graph, the trainer trains a new Gamma on it,
         # and the grapher publishes labels from that Gamma
         settle_start, status, settled = time.monotonic(), {}, False
