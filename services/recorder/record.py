@@ -21,8 +21,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out", help="MCAP file to write (with --rosbag2: the bag folder to create)")
     p.add_argument("--rosbag2", action="store_true",
                    help="write a rosbag2 bag (MCAP storage) of ROS 2 camera messages instead, for `ros2 bag play`: "
-                        "per camera, colour and depth as image_transport's compressed images (the frames' own "
-                        "JPEG/PNG bytes) and camera_info; keys that are not frames are counted, not written")
+                        "per camera, colour and depth (a JPEG or PNG as image_transport's compressed image, its own "
+                        "bytes; raw or zstd arrays as Image) and camera_info; keys that are not frames are counted, "
+                        "not written")
     p.add_argument("--key", action="append", default=[],
                    help="key expression to record (repeatable; default: every data stream, <ns>/**)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
