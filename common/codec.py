@@ -39,8 +39,9 @@ _ALLOWED_DTYPES = {"uint8", "uint16", "int8", "int16", "int32", "int64", "float3
 # "decompression bomb") is rejected without allocating its pixels: a decoded
 # image then takes at most 4096 * 4096 * 4 channels * 2 bytes = 128 MiB.
 MAX_IMAGE_PIXELS = 4096 * 4096
-# zstd level of packed arrays: level 1 compresses a 320x240 depth image (150 kB) to 69 kB in 1.2 ms and
-# decodes it in 0.6 ms, where PNG took 5.4 ms and 1.9 ms for 52 kB (README, "Depth on the wire")
+# zstd level of packed arrays: level 1 packs a 320x240 tabletop depth image (150 kB) into 73 kB in 0.75 ms and
+# unpacks it in 0.3 ms, where PNG took 3.2 ms and 1.3 ms for 54 kB (benches/bench_codec.py; README, "Depth on
+# the wire")
 ZSTD_LEVEL = 1
 # Largest array a zstd field may declare, in bytes: as much as the largest image a PNG may decode to (see
 # above), so that a few bytes declaring gigabytes are rejected before anything is allocated.
