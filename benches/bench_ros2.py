@@ -7,7 +7,7 @@ resized to 640x480 and shifted a little per frame, or a textured pattern
 where the sample is absent; a 16-bit depth plane with noise; intrinsics) are
 written three ways:
 
-- our recording (common.recording.RecordingWriter: colour JPEG 95, depth PNG, msgpack, zstd chunks);
+- our recording (common.recording.RecordingWriter: colour JPEG 95, depth zstd, msgpack, zstd chunks);
 - a rosbag2 MCAP bag written by rosbags' Writer, colour as sensor_msgs/msg/Image rgb8, depth Image 16UC1,
   CameraInfo (what a ROS 2 camera driver records);
 - the same bag with colour as CompressedImage jpeg (image_transport's compressed topic).
@@ -15,7 +15,7 @@ written three ways:
 For each, the recorder's own work per frame pair is timed, as its stream
 loop does it: read the next frame from the source (decode, pair, check) and
 encode it for the wire (common.messages.encode_frame with --color-codec raw,
-the default: colour raw, depth PNG). Zenoh's put is left out (it is the
+the default: colour raw, depth zstd). Zenoh's put is left out (it is the
 same for every source). The best of ``--repeats`` passes is printed.
 """
 from __future__ import annotations
@@ -104,7 +104,7 @@ def main() -> int:
             if os.path.isdir(path) else os.path.getsize(path)
         return f"{total / 1e6:.0f} MB"
 
-    rows = [("our MCAP recording (JPEG + PNG)", ours, lambda: iter_recording(ours, with_ground_truth=False)),
+    rows = [("our MCAP recording (JPEG + zstd)", ours, lambda: iter_recording(ours, with_ground_truth=False)),
             ("rosbag2 MCAP, Image rgb8 + 16UC1", raw_bag,
              lambda: open_dataset("rosbag2", raw_bag, color_topic=msgs.COLOR_TOPIC).iter_frames()),
             ("rosbag2 MCAP, CompressedImage jpeg + 16UC1", jpeg_bag,
