@@ -5,6 +5,7 @@ absolute path; a test that needs one is skipped, saying which, where it is absen
 """
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
 
 import pytest
@@ -12,6 +13,7 @@ import pytest
 from rws.testing.live import Pipeline
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+BENCHES = Path(__file__).resolve().parents[1] / "benches"
 
 
 def _shared(relative: str) -> str:
@@ -19,6 +21,17 @@ def _shared(relative: str) -> str:
     if not path.is_dir():
         pytest.skip(f"shared data {relative} not found at {path} (the repository's ../shared)")
     return str(path)
+
+
+@pytest.fixture(scope="session")
+def load_bench():
+    """A loader of one of benches/' scripts as a module (they are scripts, not a package), by file stem."""
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, BENCHES / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+    return load
 
 
 @pytest.fixture(scope="session")

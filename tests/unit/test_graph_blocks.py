@@ -1,7 +1,5 @@
 """build_graph_from_blocks: the graph from features read in blocks of whole sequences (builder.py)."""
 import dataclasses
-import importlib.util
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -170,16 +168,8 @@ def test_a_block_that_changes_between_the_passes_is_refused():
         build_graph_from_blocks(flaky, sizes, SMALL)
 
 
-def _bench():
-    path = Path(__file__).resolve().parents[2] / "benches" / "bench_graph_scale.py"
-    spec = importlib.util.spec_from_file_location("bench_graph_scale", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_the_bench_mixture_in_blocks_is_the_whole_mixture():
-    bench = _bench()
+def test_the_bench_mixture_in_blocks_is_the_whole_mixture(load_bench):
+    bench = load_bench("bench_graph_scale")
     n, frames, dim = 700, 30, 4
     features, seqs = bench.mixture(n, frames, dim, seed=3)
     plan = bench.block_plan(n, 300, frames)   # 300 rounds to a multiple of mixture's step (136 at 30 frames)

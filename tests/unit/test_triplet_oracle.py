@@ -1,25 +1,14 @@
 """benches/bench_triplet_oracle.py's draws from the truth: right category, never the anchor, spread over the pool."""
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-
-def _bench():
-    path = Path(__file__).resolve().parents[2] / "benches" / "bench_triplet_oracle.py"
-    spec = importlib.util.spec_from_file_location("bench_triplet_oracle", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 CATEGORY = np.array([0, 0, 0, 1, 1, 2])   # three sequences of category 0, two of 1, one of 2
 
 
-def test_true_positives_are_other_sequences_of_the_anchor_category():
+def test_true_positives_are_other_sequences_of_the_anchor_category(load_bench):
     anchor = np.repeat(np.arange(6), 200)
-    picks = _bench().true_draws(anchor, CATEGORY, True, np.random.default_rng(0))
+    picks = load_bench("bench_triplet_oracle").true_draws(anchor, CATEGORY, True, np.random.default_rng(0))
     assert np.array_equal(CATEGORY[picks], CATEGORY[anchor])
     alone = anchor == 5                       # category 2 has no other sequence: the anchor itself
     assert np.array_equal(picks[alone], anchor[alone])
@@ -29,14 +18,14 @@ def test_true_positives_are_other_sequences_of_the_anchor_category():
     assert counts[0] == 0 and 60 < counts[1] < 140 and counts[1] + counts[2] == 200
 
 
-def test_true_negatives_are_sequences_of_other_categories():
+def test_true_negatives_are_sequences_of_other_categories(load_bench):
     anchor = np.repeat(np.arange(6), 300)
-    picks = _bench().true_draws(anchor, CATEGORY, False, np.random.default_rng(1))
+    picks = load_bench("bench_triplet_oracle").true_draws(anchor, CATEGORY, False, np.random.default_rng(1))
     assert not np.any(CATEGORY[picks] == CATEGORY[anchor])
     # anchor 5 (category 2) draws uniformly among the five others: each about 60 of 300
     assert set(np.bincount(picks[anchor == 5], minlength=5)[:5] > 25) == {True}
 
 
-def test_true_negatives_need_a_second_category():
+def test_true_negatives_need_a_second_category(load_bench):
     with pytest.raises(ValueError, match="no negative"):
-        _bench().true_draws(np.array([0, 1]), np.array([0, 0]), False, np.random.default_rng(0))
+        load_bench("bench_triplet_oracle").true_draws(np.array([0, 1]), np.array([0, 0]), False, np.random.default_rng(0))
