@@ -9,8 +9,9 @@ mid-level columns), with the same anchors, seed and training:
   both             both replaced.
 Every row keeps the walk triplet's confidence (the paper's conf), so that only which sequences are
 positives and negatives changes (a true positive that W does not link would get conf 0). Prints ACC per row and seed and
-the share of positives of the anchor's category and of negatives of another. The truth is used only to draw
-the replaced triplets and to score. Run:
+the share of positives of the anchor's category and of negatives of another, and where the masks carry instances,
+what the graph's positives are: the anchor's own sequence, another sequence of its object (instance), another
+object of its category, or another category. The truth is used only to draw the replaced triplets and to score. Run:
     python benches/bench_triplet_oracle.py MASKS.npz [--seeds 3] [--first-seed 0] [--categories K] [--threads 1]
 """
 from __future__ import annotations
@@ -30,6 +31,7 @@ from services.grapher.sampling import mask_triplets, random_walk_triplets
 from services.trainer.projection import TrainParams, embed, train_projection
 
 ROWS = ("graph", "true negatives", "true positives", "both")
+POSITIVE_KINDS = ("own sequence", "own object", "other object", "other category")
 
 
 def true_draws(anchor: np.ndarray, category: np.ndarray, same: bool, rng: np.random.Generator) -> np.ndarray:
@@ -50,6 +52,17 @@ def true_draws(anchor: np.ndarray, category: np.ndarray, same: bool, rng: np.ran
     return out
 
 
+def positive_kinds(anchor: np.ndarray, positive: np.ndarray, category: np.ndarray,
+                   instance: np.ndarray) -> dict[str, float]:
+    """Share of the positives (sequence indices, as the anchors) in each of POSITIVE_KINDS, from each sequence's
+    ``category`` and ``instance``; an instance is one object, named within its category."""
+    same_category = category[positive] == category[anchor]
+    own_sequence = positive == anchor
+    own_object = same_category & (instance[positive] == instance[anchor]) & ~own_sequence
+    shares = (own_sequence, own_object, same_category & ~own_sequence & ~own_object, ~same_category)
+    return {kind: float(np.mean(share)) for kind, share in zip(POSITIVE_KINDS, shares)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("masks", help="a masks-<key>.npz of rws eval's feature cache, with categories")
@@ -66,12 +79,18 @@ def main() -> None:
     index = masks.sequence_index
     category = np.zeros(len(masks.sequence_ids), dtype=np.int64)
     category[index] = masks.category     # given masks: one category a sequence
+    instance = np.zeros(len(masks.sequence_ids), dtype=np.int64)
+    instance[index] = masks.instance
+    has_instances = bool((masks.instance >= 0).all())
+    kinds = []
     k = args.categories or len(np.unique(category))
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     results = {row: {"acc": [], "positive": [], "negative": []} for row in ROWS}
     for seed in seeds:
         graph = build_graph(masks.features, index, params.graph, seed=seed)
         walk = random_walk_triplets(graph.walk, graph.weights, params.n_triplets, seed, params.positive_self)
+        if has_instances:
+            kinds.append(positive_kinds(walk.anchor, walk.positive, category, instance))
         rng = np.random.default_rng(seed)
         positives = true_draws(walk.anchor, category, True, rng)
         negatives = true_draws(walk.anchor, category, False, rng)
@@ -93,6 +112,9 @@ def main() -> None:
         print(f"  {row:15s} ACC {np.mean(r['acc']):5.1f} ± {np.std(r['acc']):4.1f}  positives of the anchor's "
               f"category {np.mean(r['positive']):5.1f}%  negatives of another {np.mean(r['negative']):5.1f}%  "
               f"({', '.join(f'{v:.1f}' for v in r['acc'])})")
+    if kinds:
+        print("  the graph's positives: " + ", ".join(
+            f"{kind} {100 * np.mean([k[kind] for k in kinds]):.1f}%" for kind in POSITIVE_KINDS))
 
 
 if __name__ == "__main__":

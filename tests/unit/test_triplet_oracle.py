@@ -29,3 +29,12 @@ def test_true_negatives_are_sequences_of_other_categories(load_bench):
 def test_true_negatives_need_a_second_category(load_bench):
     with pytest.raises(ValueError, match="no negative"):
         load_bench("bench_triplet_oracle").true_draws(np.array([0, 1]), np.array([0, 0]), False, np.random.default_rng(0))
+
+
+def test_positive_kinds_split_the_positives_by_hand(load_bench):
+    # sequences: 0 and 1 are object 7 of category 0, 2 is object 8 of category 0, 3 is category 1
+    category, instance = np.array([0, 0, 0, 1]), np.array([7, 7, 8, 7])
+    anchor = np.array([0, 0, 0, 0, 0])
+    positive = np.array([0, 1, 1, 2, 3])   # own sequence, own object twice, other object, other category
+    shares = load_bench("bench_triplet_oracle").positive_kinds(anchor, positive, category, instance)
+    assert shares == {"own sequence": 0.2, "own object": 0.4, "other object": 0.2, "other category": 0.2}
