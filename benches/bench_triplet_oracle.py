@@ -114,7 +114,7 @@ def main() -> None:
               f"({', '.join(f'{v:.1f}' for v in r['acc'])})")
     if kinds:
         print("  the graph's positives: " + ", ".join(
-            f"{kind} {100 * np.mean([k[kind] for k in kinds]):.1f}%" for kind in POSITIVE_KINDS))
+            f"{kind} {100 * np.mean([seed_kinds[kind] for seed_kinds in kinds]):.1f}%" for kind in POSITIVE_KINDS))
 
 
 if __name__ == "__main__":
