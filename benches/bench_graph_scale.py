@@ -10,6 +10,7 @@ are part of it. Run (one thread, as measured in the README):
     OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --sizes 100000 --dim 128
     OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --sizes 1000 3000 --backend dense   # the crossover
     OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --sizes 1000 10000 100000 --dim 128 --incremental
+    OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --sizes 1000 10000 --dim 128 --incremental --mid-level 112
     OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --relabel --sizes 10000 100000 --dim 128
     OMP_NUM_THREADS=1 python benches/bench_graph_scale.py --incremental --sizes 10000 --dim 128 \
         --relabel-max 10000 --background-refresh-max 10000   # the worker's adds during a refresh
@@ -138,6 +139,8 @@ def incremental(n: int, args) -> dict:
     from services.grapher.builder import GraphParams
     from services.grapher.incremental import IncrementalGraph
     features, sequence_index = mixture(n, args.frames, args.dim, args.seed)
+    # mid-level columns of the same sequences (the same categories and views: the mixture's draws come first)
+    mid = mixture(n, args.frames, args.mid_level, args.seed)[0] if args.mid_level else None
     params = dataclasses.replace(GraphParams(), backend=args.backend, max_candidates=args.max_candidates)
     # n sequences added (in one add() by default: its first refit builds the graph as offline), then refitted
     # once more (what the live grapher does whenever the masks grew by refit_growth); no refit while timing
@@ -147,15 +150,18 @@ def incremental(n: int, args) -> dict:
     batch = args.batch or n
     for start in range(0, n, batch):
         stop = min(start + batch, n)
-        graph.add([(f"s{i}", "cam0", f"v{i // 4}", features[bounds[i]:bounds[i + 1]]) for i in range(start, stop)])
+        graph.add([(f"s{i}", "cam0", f"v{i // 4}", features[bounds[i]:bounds[i + 1]],
+                    None if mid is None else mid[bounds[i]:bounds[i + 1]]) for i in range(start, stop)])
     t = time.perf_counter()
     graph.refit()
     refit = time.perf_counter() - t
     built = time.perf_counter() - t0
     extra, _ = mixture(args.adds, args.frames, args.dim, args.seed, first=n)
+    extra_mid = mixture(args.adds, args.frames, args.mid_level, args.seed, first=n)[0] if args.mid_level else None
     add_s, add_cpu = [], []
     for i in range(args.adds):
-        item = [(f"new{i}", "cam0", f"w{i}", extra[i * args.frames:(i + 1) * args.frames])]
+        rows = slice(i * args.frames, (i + 1) * args.frames)
+        item = [(f"new{i}", "cam0", f"w{i}", extra[rows], None if extra_mid is None else extra_mid[rows])]
         t, c = time.perf_counter(), time.process_time()
         graph.add(item)
         add_s.append(time.perf_counter() - t)
@@ -163,7 +169,8 @@ def incremental(n: int, args) -> dict:
     t = time.perf_counter()
     graph.sample_triplets(args.triplets, seed=args.seed)
     sampled = time.perf_counter() - t
-    result = {"n": n, "mode": "incremental", "sparse": graph.is_sparse, "build_s": built, "refit_s": refit,
+    result = {"n": n, "mode": "incremental", "mid_level": args.mid_level, "sparse": graph.is_sparse,
+              "build_s": built, "refit_s": refit,
               "add_median_ms": 1e3 * float(np.median(add_s)), "add_max_ms": 1e3 * float(np.max(add_s)),
               "add_cpu_median_ms": 1e3 * float(np.median(add_cpu)), "add_cpu_max_ms": 1e3 * float(np.max(add_cpu)),
               "add_max_index": int(np.argmax(add_s)),
@@ -267,6 +274,9 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=0,
                         help="sequences per add() while building (incremental; 0: all in one)")
     parser.add_argument("--adds", type=int, default=20, help="single sequences added and timed (incremental)")
+    parser.add_argument("--mid-level", type=int, default=0, metavar="M",
+                        help="incremental: M mid-level columns beside each mask's features, as the featurizer sends "
+                             "112 (the default graph then also keeps its graph on them, GraphParams.columns); 0: none")
     parser.add_argument("--relabel-max", type=int, default=0,
                         help="also time one label refresh at sizes up to this (incremental)")
     parser.add_argument("--background-refresh-max", type=int, default=0,

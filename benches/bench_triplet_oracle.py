@@ -3,7 +3,7 @@
 On a feature cache of rws eval (``masks-<key>.npz``, see benches/bench_methods.py) with ground-truth
 categories, ours is trained four ways, each then partitioned as ours partitions (the sequences, beside the
 mid-level columns), with the same anchors, seed and training:
-  graph            the weighted graph's random-walk triplets, as rws eval trains ours (given masks);
+  graph            ours' graph's random-walk triplets (builder.ours_graph), as rws eval trains ours (given masks);
   true negatives   each negative replaced by a uniform draw among the sequences of other categories;
   true positives   each positive replaced by a uniform draw among the other sequences of the anchor's category;
   both             both replaced.
@@ -27,6 +27,7 @@ from common.threads import COMPUTE, apply_thread_policy
 from common.types import Triplets
 from rws.evaluate import MaskSet, build_graph, label_masks
 from rws.params import MethodParams
+from services.grapher.builder import ours_graph
 from services.grapher.sampling import mask_triplets, random_walk_triplets
 from services.trainer.projection import TrainParams, embed, train_projection
 
@@ -87,7 +88,8 @@ def main() -> None:
     seeds = range(args.first_seed, args.first_seed + args.seeds)
     results = {row: {"acc": [], "positive": [], "negative": []} for row in ROWS}
     for seed in seeds:
-        graph = build_graph(masks.features, index, params.graph, seed=seed)
+        graph = ours_graph(build_graph(masks.features, index, params.graph, seed=seed), masks.mid_level, index,
+                           params.graph, seed=seed)
         walk = random_walk_triplets(graph.walk, graph.weights, params.n_triplets, seed, params.positive_self)
         if has_instances:
             kinds.append(positive_kinds(walk.anchor, walk.positive, category, instance))

@@ -17,7 +17,7 @@ DEFAULT_CACHE = os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser
 _positive_int = positive_int
 
 # rws eval's flags, generated from the stages' own parameter dataclasses (field names)
-EVAL_GRAPH = ("lam", "horizon", "n_global_clusters", "partial_track_share")
+EVAL_GRAPH = ("lam", "horizon", "n_global_clusters", "partial_track_share", "columns")
 EVAL_TRAIN = ("epochs", "alpha", "cancel_false_negatives")
 EVAL_METHODS = ("n_triplets",)
 

@@ -27,7 +27,7 @@ from common.metrics import best_f_beta, clustering_scores
 from common.types import Frame, GroundTruth, Segment, Sequence, Triplets
 from services.featurizer.crops import crop_segment
 from services.featurizer.extractors import FeatureExtractor
-from services.grapher.builder import SequenceGraph, build_graph
+from services.grapher.builder import SequenceGraph, build_graph, ours_graph
 from services.grapher.graph import viewpoint_centroids, viewpoint_distance
 from services.grapher.labels import category_labels, label_masks
 from services.grapher.partition import estimate_categories
@@ -314,18 +314,22 @@ def _trained_embedding(masks: MaskSet, triplets: Triplets, params: TrainParams, 
 
 
 def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_graph: SequenceGraph,
-                  n_categories: int, params: MethodParams, seed: int, trained: dict | None = None) -> np.ndarray:
+                  n_categories: int, params: MethodParams, seed: int, trained: dict | None = None,
+                  our_graph: SequenceGraph | None = None) -> np.ndarray:
     """Category label of every mask under one compared method, for one seed.
 
-    ``trained`` (one dict per seed) keeps each trained Gamma(Phi); without
-    false-negative cancelling (the default) and with no partial track (always
-    so with given masks, or with ``--partial-track-share 0``)
+    ``graph`` is the paper's (on Phi); ``our_graph`` the one ours' triplets come
+    from (builder.ours_graph; ``graph`` where None). ``trained`` (one dict per
+    seed) keeps each trained Gamma(Phi); where ours walks the paper's graph,
+    without false-negative cancelling (the default) and with no partial track
+    (always so with given masks, or with ``--partial-track-share 0``)
     rws-sequence-spectral clusters the very embedding rws-weighted trains
     (same triplets, same seed), which is then trained once.
     """
     # the paper's rows train as the paper does; only ours may cancel false negatives (TrainParams says when) and
     # leaves partial tracks out of anchors and positives (GraphParams.partial_track_share)
     ours = method == "rws-sequence-spectral"
+    our_graph = graph if our_graph is None else our_graph
     train = TrainParams(**{**asdict(params.train), "seed": seed,
                            "cancel_false_negatives": ours and params.train.cancel_false_negatives})
     n = params.n_triplets
@@ -347,7 +351,8 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
     elif method == "rws-binary":
         triplets = random_walk_triplets(binary_graph.walk, binary_graph.weights, n, seed, params.positive_self)
     elif method in ("rws-weighted", "rws-standard-triplet", "rws-sequence-spectral"):
-        triplets = random_walk_triplets(graph.walk, graph.weights, n, seed, params.positive_self)
+        walked = our_graph if ours else graph
+        triplets = random_walk_triplets(walked.walk, walked.weights, n, seed, params.positive_self)
         if method == "rws-standard-triplet":
             train.loss = "standard"
         if ours:
@@ -356,9 +361,10 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
             triplets = without_partial_tracks(triplets, partial) if partial_left_out else triplets
     else:
         raise ValueError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-    # without cancelling and with no partial track left out, ours clusters the very Gamma rws-weighted trains
-    # (same triplets, same seed): trained once
-    gamma = "rws-weighted" if ours and not train.cancel_false_negatives and not partial_left_out else method
+    # on the paper's graph, without cancelling and with no partial track left out, ours clusters the very Gamma
+    # rws-weighted trains (same triplets, same seed): trained once
+    shared = our_graph is graph and not train.cancel_false_negatives and not partial_left_out
+    gamma = "rws-weighted" if ours and shared else method
     if gamma not in trained:
         trained[gamma] = _trained_embedding(masks, triplets, train, seed)
     if ours:
@@ -366,7 +372,7 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
         # --cancel-false-negatives, likely false negatives left out in its second half), then the sequences
         # partitioned on Gamma beside the mid-level columns, each mask taking its sequence's label
         return label_masks(trained[gamma], masks.sequence_index, n_categories, seed, "sequence-spectral",
-                           partition=params.partition, graph_weights=graph.weights, mid_level=masks.mid_level)
+                           partition=params.partition, graph_weights=our_graph.weights, mid_level=masks.mid_level)
     return category_labels(trained[gamma], n_categories, seed=seed, n_init=params.kmeans_n_init)
 
 
@@ -412,6 +418,10 @@ def run_methods(masks: MaskSet, n_categories: int | str, seeds: Iterable[int], p
         graph = build_graph(masks.features, masks.sequence_index, params.graph, seed=seed)
         binary = graph.with_binary(True, params.graph.horizon)
         timings.setdefault("graph_s", []).append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        our_graph = (ours_graph(graph, masks.mid_level, masks.sequence_index, params.graph, seed=seed)
+                     if DEFAULT_METHOD in methods else graph)
+        our_graph_s = time.perf_counter() - t0   # counted in ours' time below
         first_graph = first_graph or graph
         trained: dict = {}
         for method in methods:
@@ -420,13 +430,15 @@ def run_methods(masks: MaskSet, n_categories: int | str, seeds: Iterable[int], p
                 continue
             t0 = time.perf_counter()
             try:
-                labels = method_labels(method, masks, graph, binary, n_categories, params, seed, trained)
+                labels = method_labels(method, masks, graph, binary, n_categories, params, seed, trained,
+                                       our_graph)
             except ValueError as exc:
                 cannot_run[method] = str(exc)
                 log.warning("%s left out: %s", method, exc)
                 steps.update()
                 continue
-            timings.setdefault(f"{method}_s", []).append(time.perf_counter() - t0)
+            timings.setdefault(f"{method}_s", []).append(time.perf_counter() - t0
+                                                         + (our_graph_s if method == DEFAULT_METHOD else 0.0))
             if scored.any():
                 for metric, value in clustering_scores(masks.category[scored], labels[scored]).items():
                     runs[method][metric].append(value)

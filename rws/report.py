@@ -25,7 +25,7 @@ METHOD_TITLES = {
     "dec": "DEC",
     "deepcluster": "DeepCluster",
     "features-sequence-spectral": "Phi + mid-level + sequence spectral (no graph)",
-    "rws-sequence-spectral": "Ours: Gamma + mid-level + sequence spectral (default)",
+    "rws-sequence-spectral": "Ours: agreement graph, Gamma + mid-level, sequence spectral (default)",
 }
 MATCHING_TITLES = {
     "mean-feature-distance": "Mean feature distance",

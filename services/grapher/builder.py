@@ -102,6 +102,33 @@ def graph_from_summaries(histograms: sparse.spmatrix, centroids: np.ndarray, des
     return graph
 
 
+def agreement_graph(phi_graph: SequenceGraph, mid_graph: SequenceGraph, horizon: int) -> SequenceGraph:
+    """The graph both features agree on (GraphParams.columns "agreement"): W = sqrt(W_phi W_mid), elementwise,
+    and its walk; W+, W- and lambda are phi's, for the record. Both graphs must be over the same sequences and
+    both dense or both sparse (as build_graph makes them for one n)."""
+    if phi_graph.weights.shape != mid_graph.weights.shape or phi_graph.sparse != mid_graph.sparse:
+        raise ValueError(f"the two graphs differ: {phi_graph.weights.shape} {'sparse' if phi_graph.sparse else 'dense'}"
+                         f" and {mid_graph.weights.shape} {'sparse' if mid_graph.sparse else 'dense'}")
+    if phi_graph.sparse:
+        weights = sparse.csr_matrix(phi_graph.weights.multiply(mid_graph.weights)).sqrt()
+        weights.eliminate_zeros()
+        walk = SparseWalk(sparse_transition_matrix(weights), horizon)
+    else:
+        weights = np.sqrt(phi_graph.weights * mid_graph.weights)
+        walk = walk_distribution(transition_matrix(weights), horizon)
+    return SequenceGraph(phi_graph.similarity, phi_graph.distance, weights, walk, phi_graph.lam)
+
+
+def ours_graph(phi_graph: SequenceGraph, mid_level: np.ndarray, sequence_index: np.ndarray, params: GraphParams,
+               seed: int = 0) -> SequenceGraph:
+    """The graph of ours' triplets: ``phi_graph`` itself (build_graph of phi) where params.columns is "phi" or
+    the masks have no mid-level columns, else its agreement with the graph built the same way on ``mid_level``
+    (n_masks, m)."""
+    if params.columns == "phi" or mid_level is None or np.shape(mid_level)[1] == 0:
+        return phi_graph
+    return agreement_graph(phi_graph, build_graph(mid_level, sequence_index, params, seed=seed), params.horizon)
+
+
 def _needs_descriptors(n_sequences: int, params: GraphParams) -> bool:
     return use_sparse(n_sequences, params) and params.candidates == "neighbors"
 

@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from scipy import sparse
@@ -55,7 +55,8 @@ from scipy import sparse
 from common.store import GrowableRows
 from common.types import Triplets
 from common.validation import check_features
-from services.grapher.builder import GraphParams, SequenceGraph, combine_graph, global_cluster_count, use_sparse
+from services.grapher.builder import (GraphParams, SequenceGraph, agreement_graph, combine_graph,
+                                      global_cluster_count, use_sparse)
 from services.grapher.graph import (_nearest_centroid, _top_per_row, cluster_histograms, extend_pair_graph,
                                     global_clusters, lambda_from_row_ratios, pair_shared_cluster_counts,
                                     pair_viewpoint_distance, row_ratio_statistics, shared_cluster_candidates,
@@ -63,8 +64,11 @@ from services.grapher.graph import (_nearest_centroid, _top_per_row, cluster_his
 from services.grapher.labels import label_masks, sequence_labels, stable_relabel
 from services.grapher.sampling import mask_triplets, partial_tracks, random_walk_triplets, without_partial_tracks
 
-STATE_VERSION = 3           # 2: the sparse graph's pair list; 3: the mid-level columns; versions 1 and 2 still read
-READABLE_VERSIONS = (1, 2, 3)
+# 2: the sparse graph's pair list; 3: the mid-level columns; 4: the graph on them (GraphParams.columns
+# "agreement"), rebuilt from the mid-level columns when an older state is read
+STATE_VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
+AGREEMENT_PREFIX = "agreement_"    # the mid-level graph's arrays in a saved state
 
 
 class _Square:
@@ -256,6 +260,10 @@ class IncrementalGraph:
         self._index: _InvertedIndex | None = None    # cluster -> sequences, for the sparse graph's new rows
         self.refits = 0
         self.labels: SequenceLabels | None = None
+        # GraphParams.columns "agreement": the same graph kept on the mid-level columns, joined with this one's W
+        # where triplets are drawn (builder.agreement_graph); it refits on the same schedule, as the masks are the same
+        self._mid_graph = (IncrementalGraph(replace(params, columns="phi"), refit_growth, seed)
+                           if params.columns == "agreement" else None)
 
     # ------------------------------------------------------------ sizes and lookups
 
@@ -370,6 +378,9 @@ class IncrementalGraph:
         self._lengths.append(lengths)
         self._viewpoints.append(viewpoint_centroids(new_features, local_sequence, len(fresh),
                                                     self.params.n_viewpoints, seed=self.seed))
+        if self._mid_graph is not None and fresh[0][4].shape[1]:
+            self._mid_graph.add([(sequence_id, camera_id, video_id, mid)
+                                 for sequence_id, camera_id, video_id, _, mid in fresh])
         if self.is_sparse or use_sparse(self.n_sequences, self.params):
             self._add_sparse(start, new_features, local_sequence, len(fresh))
             return len(fresh)
@@ -382,7 +393,7 @@ class IncrementalGraph:
         distance[np.arange(len(fresh)), start + np.arange(len(fresh))] = 0.0
         self._minus.set_rows(start, distance)
         if self._centroids is None or self.n_masks >= self._fitted_masks * (1 + self.refit_growth):
-            self.refit()
+            self._refit_own()
         else:
             ids = _nearest_centroid(new_features, self._centroids)
             self._cluster.append(ids)
@@ -393,7 +404,13 @@ class IncrementalGraph:
         return len(fresh)
 
     def refit(self) -> None:
-        """Cluster all masks afresh (as offline) and recompute W+ from the new histograms."""
+        """Cluster all masks afresh (as offline) and recompute W+ from the new histograms (of the mid-level
+        graph too)."""
+        self._refit_own()
+        if self._mid_graph is not None and self._mid_graph.n_sequences:
+            self._mid_graph.refit()
+
+    def _refit_own(self) -> None:
         ids = global_clusters(self.features, global_cluster_count(self.n_masks, self.params), seed=self.seed)
         k = int(ids.max()) + 1
         counts = np.bincount(ids, minlength=k).astype(np.float64)
@@ -439,7 +456,7 @@ class IncrementalGraph:
     def _add_sparse(self, start: int, new_features: np.ndarray, local_sequence: np.ndarray, m: int) -> None:
         """add() on the sparse graph: new sequences' candidate pairs and their W+ and W- only."""
         if self._centroids is None or self.n_masks >= self._fitted_masks * (1 + self.refit_growth):
-            self.refit()   # sparse from here on
+            self._refit_own()   # sparse from here on
             return
         if not self.is_sparse:   # the graph has just grown past dense_max_sequences: turn sparse
             self._sparse_from_histograms()   # the histograms of the sequences before this batch
@@ -468,7 +485,15 @@ class IncrementalGraph:
     # ------------------------------------------------------------ walks and labels
 
     def graph(self) -> SequenceGraph:
-        """lambda, W and T^H of the current W+ and W- (the offline combine step)."""
+        """lambda, W and T^H of the current W+ and W- (the offline combine step); with the mid-level graph
+        (GraphParams.columns "agreement", the featurizer sending the columns), the two graphs' agreement, as
+        offline (builder.ours_graph)."""
+        own = self._own_graph()
+        if self._mid_graph is not None and self._mid_graph.n_sequences == self.n_sequences:
+            return agreement_graph(own, self._mid_graph._own_graph(), self.params.horizon)
+        return own
+
+    def _own_graph(self) -> SequenceGraph:
         if self.n_sequences < 2:
             raise ValueError(f"a graph needs at least 2 sequences, got {self.n_sequences}")
         if self.is_sparse:
@@ -523,6 +548,15 @@ class IncrementalGraph:
 
     def save(self, path: str, extra: dict | None = None) -> None:
         """Write the whole state to ``path`` (npz, atomically); ``extra`` is JSON kept alongside."""
+        meta, arrays = self._state(extra)
+        if self._mid_graph is not None:
+            meta["agreement"], mid_arrays = self._mid_graph._state(None)
+            arrays.update({AGREEMENT_PREFIX + name: value for name, value in mid_arrays.items()})
+        tmp = f"{path}.tmp.npz"
+        np.savez(tmp, meta=json.dumps(meta), **arrays)
+        os.replace(tmp, path)
+
+    def _state(self, extra: dict | None) -> tuple[dict, dict]:
         meta = {"version": STATE_VERSION, "params": asdict(self.params), "refit_growth": self.refit_growth,
                 "seed": self.seed, "sequence_ids": self.sequence_ids, "camera_ids": self.camera_ids,
                 "video_ids": self.video_ids, "fitted_masks": self._fitted_masks, "refits": self.refits,
@@ -538,9 +572,7 @@ class IncrementalGraph:
                      if self.is_sparse else {}),
                   "mask_labels": self.labels.mask_labels if self.labels is not None else empty,
                   "sequence_labels": self.labels.sequence_labels if self.labels is not None else empty}
-        tmp = f"{path}.tmp.npz"
-        np.savez(tmp, meta=json.dumps(meta), **arrays)
-        os.replace(tmp, path)
+        return meta, arrays
 
     @classmethod
     def load(cls, path: str) -> tuple["IncrementalGraph", dict]:
@@ -554,6 +586,19 @@ class IncrementalGraph:
         if meta.get("version") not in READABLE_VERSIONS:
             raise ValueError(f"{path}: state version {meta.get('version')!r}, this build reads "
                              f"{', '.join(map(str, READABLE_VERSIONS))}")
+        own = {k: v for k, v in arrays.items() if not k.startswith(AGREEMENT_PREFIX)}
+        graph = cls._from_state(meta, own)
+        if graph._mid_graph is not None and "agreement" in meta and len(own) < len(arrays):
+            graph._mid_graph = cls._from_state(meta["agreement"], {k[len(AGREEMENT_PREFIX):]: v for k, v in arrays.items()
+                                                                   if k.startswith(AGREEMENT_PREFIX)})
+        elif graph._mid_graph is not None and graph.mid_level.shape[1]:   # saved before version 4: built afresh
+            starts = np.concatenate([[0], np.cumsum(graph.mask_counts)]).astype(np.int64)
+            graph._mid_graph.add([(sid, cam, vid, graph.mid_level[starts[i]:starts[i + 1]]) for i, (sid, cam, vid)
+                                  in enumerate(zip(graph.sequence_ids, graph.camera_ids, graph.video_ids))])
+        return graph, meta["extra"]
+
+    @classmethod
+    def _from_state(cls, meta: dict, arrays: dict) -> "IncrementalGraph":
         graph = cls(GraphParams(**meta["params"]), meta["refit_growth"], meta["seed"])
         graph.sequence_ids, graph.camera_ids, graph.video_ids = meta["sequence_ids"], meta["camera_ids"], meta["video_ids"]
         graph._row = {s: i for i, s in enumerate(graph.sequence_ids)}
@@ -577,4 +622,4 @@ class IncrementalGraph:
         if len(arrays["sequence_labels"]):
             graph.labels = SequenceLabels(arrays["mask_labels"].astype(np.int64),
                                           arrays["sequence_labels"].astype(np.int64))
-        return graph, meta["extra"]
+        return graph

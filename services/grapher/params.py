@@ -10,6 +10,7 @@ PLUS_NORMALIZATIONS = ("count", "fraction")      # see graph.shared_cluster_coun
 MINUS_REDUCTIONS = ("sum", "mean")               # see graph.viewpoint_distance
 GRAPH_BACKENDS = ("auto", "dense", "sparse")     # see builder.use_sparse
 CANDIDATE_SOURCES = ("shared-cluster", "neighbors")  # see graph.sparse_candidates
+GRAPH_COLUMNS = ("phi", "agreement")             # see builder.agreement_graph
 # Up to this many sequences "auto" builds the dense graph: every pair's W- exactly, and bit for bit the graph
 # the README's tables were made with (150-316 sequences; CORe50 has 550). Measured with
 # benches/bench_graph_scale.py (30 frames x 1280-d, one thread): the two paths take the same time up to 300
@@ -60,6 +61,14 @@ class GraphParams:
                                  help="W- as the 'sum' (paper) or the 'mean' of the matched viewpoint distances, "
                                       "see viewpoint_distance")
     binary: bool = param(False, help="keep only the graph's structure (the paper's binary-graph ablation)")
+    columns: str = param("agreement", flag="--graph-columns", choices=GRAPH_COLUMNS,
+                         help="what ours' graph (rws eval's default method and the live grapher) is built on: "
+                              "'phi', the CNN's pooled features (the paper; its rows of rws eval always use it), or "
+                              "'agreement': W built on phi and, apart, on the featurizer's mid-level columns, each "
+                              "with its own lambda, and joined as their geometric mean sqrt(W_phi W_mid), so that "
+                              "two sequences stay linked only where both features link them (on fruits360 and its "
+                              "splits, W on phi links similar fruit of different kinds; README, \"A graph both "
+                              "features agree on\"); with no mid-level columns, phi")
     partial_track_share: float = param(
         2 / 3, help="ours (the default method and the live grapher): a sequence with fewer masks than this share "
                     "of the median sequence's (a track the segmenter lost part of the way) is neither anchor nor "

@@ -6,6 +6,7 @@ from dataclasses import replace
 
 from rws.evaluate import (MATCHING_METHODS, METHODS, MaskSet, MethodParams, build_graph, matching_scores, method_labels,
                           run_methods)
+from services.grapher.builder import ours_graph
 from services.grapher.labels import label_masks
 from services.grapher.partition import joint_embedding
 from services.trainer.projection import TrainParams
@@ -57,12 +58,25 @@ def test_seeded_methods_repeat_exactly():
     assert a == b
 
 
-def _trained_after_weighted_and_ours(masks: MaskSet, params: MethodParams) -> set[str]:
+def _trained_after_weighted_and_ours(masks: MaskSet, params: MethodParams, agreement: bool = False) -> set[str]:
     graph = build_graph(masks.features, masks.sequence_index, params.graph, seed=0)
+    our_graph = ours_graph(graph, masks.mid_level, masks.sequence_index, params.graph) if agreement else None
     trained: dict = {}
     for method in ("rws-weighted", "rws-sequence-spectral"):
-        method_labels(method, masks, graph, graph.with_binary(True, params.graph.horizon), 3, params, 0, trained)
+        method_labels(method, masks, graph, graph.with_binary(True, params.graph.horizon), 3, params, 0, trained,
+                      our_graph)
     return set(trained)
+
+
+def test_ours_on_the_agreement_graph_trains_a_gamma_of_its_own():
+    whole = blob_masks()
+    rng = np.random.default_rng(1)
+    mid = (whole.features[:, :4] + rng.normal(size=(len(whole.features), 4))).astype(np.float32)
+    with_mid = replace(whole, mid_level=mid)
+    assert _trained_after_weighted_and_ours(with_mid, FAST, agreement=True) == {"rws-weighted",
+                                                                                 "rws-sequence-spectral"}
+    # without mid-level columns ours' graph is the paper's, and the weighted row's Gamma is reused
+    assert _trained_after_weighted_and_ours(whole, FAST, agreement=True) == {"rws-weighted"}
 
 
 def test_ours_by_default_reuses_the_weighted_gamma_only_when_no_partial_track_is_left_out():
