@@ -17,6 +17,7 @@ import numpy as np
 from common.codec import (BAD_ARRAY, BAD_FIELD, INCONSISTENT, MAX_INDEX, NON_FINITE, OUT_OF_RANGE, MessageError,
                           decode, encode, pack_array, require, require_count, require_index, require_int,
                           unpack_array)
+from common.descriptors import SHAPE_COLUMNS
 from common.messages import decode_frame
 from common.types import ClosedSequence, Frame, Segment, Sequence
 
@@ -128,12 +129,30 @@ class SegmentsMessage:
     timestamp_ns: int
     color: np.ndarray
     segments: list[Segment]
+    # (n, SHAPE_COLUMNS) float32 depth-shape columns of each mask (services.segmenter.shape), None where not sent
+    shape: np.ndarray | None = None
 
 
-def encode_segments(frame: Frame, packed_color: dict, segments: list[Segment]) -> bytes:
+def encode_segments(frame: Frame, packed_color: dict, segments: list[Segment],
+                    shape: np.ndarray | None = None) -> bytes:
+    extra = {} if shape is None else {"shape": pack_array(np.asarray(shape, dtype=np.float32))}
     return encode(SEGMENTS_SCHEMA, {"camera_id": frame.camera_id, "video_id": frame.video_id,
                                     "index": int(frame.index), "timestamp_ns": int(frame.timestamp_ns),
-                                    "color": packed_color, **_pack_segments(segments)})
+                                    "color": packed_color, **_pack_segments(segments), **extra})
+
+
+def _shape_columns(m: dict, n: int, schema: str) -> np.ndarray | None:
+    """The optional depth-shape columns: (n, SHAPE_COLUMNS) float32, finite, the flag column 0 or 1."""
+    if m.get("shape") is None:
+        return None
+    shape = unpack_array(m["shape"], f"{schema}.shape", expect_ndim=2, expect_dtype="float32")
+    if shape.shape != (n, SHAPE_COLUMNS):
+        raise MessageError(f"{schema}.shape: shape {shape.shape} does not give {SHAPE_COLUMNS} columns per mask ({n})",
+                           INCONSISTENT)
+    _finite(shape, f"{schema}.shape")
+    if n and not np.isin(shape[:, 0], (0.0, 1.0)).all():
+        raise MessageError(f"{schema}.shape: the first column (described) must be 0 or 1", OUT_OF_RANGE)
+    return np.array(shape)
 
 
 def decode_segments(payload: bytes) -> SegmentsMessage:
@@ -144,7 +163,8 @@ def decode_segments(payload: bytes) -> SegmentsMessage:
         raise MessageError(f"{SEGMENTS_SCHEMA}.color: expected (H, W, 3), got {color.shape}", BAD_ARRAY)
     n = len(require(m, "masks", list, SEGMENTS_SCHEMA))
     segments = _unpack_segments(m, video_id, np.full(n, index), SEGMENTS_SCHEMA, color.shape[:2])
-    return SegmentsMessage(camera_id, video_id, index, timestamp_ns, np.array(color), segments)
+    return SegmentsMessage(camera_id, video_id, index, timestamp_ns, np.array(color), segments,
+                           _shape_columns(m, n, SEGMENTS_SCHEMA))
 
 
 def decode_segments_packed(payload: bytes) -> tuple[SegmentsMessage, dict]:
@@ -162,7 +182,8 @@ def decode_segments_packed(payload: bytes) -> tuple[SegmentsMessage, dict]:
         raise MessageError(f"{SEGMENTS_SCHEMA}.color: expected an (H, W, 3) shape, got {str(shape)[:40]}", BAD_ARRAY)
     n = len(require(m, "masks", list, SEGMENTS_SCHEMA))
     segments = _unpack_segments(m, video_id, np.full(n, index), SEGMENTS_SCHEMA, (shape[0], shape[1]))
-    return SegmentsMessage(camera_id, video_id, index, timestamp_ns, np.zeros((0, 0, 3), np.uint8), segments), packed
+    return (SegmentsMessage(camera_id, video_id, index, timestamp_ns, np.zeros((0, 0, 3), np.uint8), segments,
+                            _shape_columns(m, n, SEGMENTS_SCHEMA)), packed)
 
 
 # ------------------------------------------------------------------ feature batches (one frame)

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.spatial.distance import cdist
 from tqdm import tqdm
 
-from common.descriptors import split_mid_level
+from common.descriptors import carries_shape, split_mid_level
 from common.metrics import best_f_beta, clustering_scores
 from common.types import Frame, GroundTruth, Segment, Sequence, Triplets
 from services.featurizer.crops import crop_segment
@@ -36,6 +36,7 @@ from services.grapher.sampling import (mask_triplets, partial_tracks, random_wal
 from services.segmenter.quality import (WorstFrames, assign_instances, combine_by_size, combine_quality,
                                         per_frame_summary, quality_by_size, quality_per_frame, segmentation_quality)
 from services.segmenter.segment import SegmenterParams, segment_frame
+from services.segmenter.shape import segment_shape_columns
 from services.tracker.tracking import MIN_TRACK_LENGTH, VideoTracks
 from services.trainer.baselines import dec_labels, deepcluster_labels
 from services.trainer.projection import TrainParams, embed, train_projection
@@ -51,7 +52,8 @@ DEFAULT_METHOD = "rws-sequence-spectral"
 MATCHING_METHODS = ("mean-feature-distance", "top-ten-nearest-viewpoints", "cut-sequence-matching",
                     "viewpoint-matching")
 THUMBNAIL = 48
-CACHE_VERSION = 3   # 2: the segmentation's failure tiles are kept with the masks; 3: and their mid-level columns
+CACHE_VERSION = 4   # 2: the segmentation's failure tiles are kept with the masks; 3: and their mid-level columns;
+# 4: and their depth-shape columns
 
 
 @dataclass
@@ -79,12 +81,16 @@ class MaskSet:
     failure_tiles: list[np.ndarray] = field(default_factory=list)
     # (n, m) float32: the mid-level columns that came after Phi (common.descriptors); (n, 0) where there are none
     mid_level: np.ndarray | None = None
+    # (n, SHAPE_COLUMNS) float32: each mask's depth-shape columns (services.segmenter.shape; flag 0 where the mask
+    # had too little depth); (n, 0) where none were computed (no depth, an extractor without a listed layout)
+    shape: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        if self.mid_level is None:
-            self.mid_level = np.zeros((len(self.features), 0), dtype=np.float32)
-        if len(self.mid_level) != len(self.features):
-            raise ValueError(f"{len(self.mid_level)} mid-level rows for {len(self.features)} masks")
+        for name, said in (("mid_level", "mid-level"), ("shape", "depth-shape")):
+            if getattr(self, name) is None:
+                setattr(self, name, np.zeros((len(self.features), 0), dtype=np.float32))
+            if len(getattr(self, name)) != len(self.features):
+                raise ValueError(f"{len(getattr(self, name))} {said} rows for {len(self.features)} masks")
 
     @property
     def video_of_sequence(self) -> np.ndarray:
@@ -104,7 +110,7 @@ class MaskSet:
     def save(self, path: str) -> None:
         np.savez(path, features=self.features, sequence_index=self.sequence_index,
                  video_index=self.video_index, frame_index=self.frame_index, category=self.category,
-                 instance=self.instance, thumbnails=self.thumbnails, mid_level=self.mid_level,
+                 instance=self.instance, thumbnails=self.thumbnails, mid_level=self.mid_level, shape=self.shape,
                  meta=json.dumps({"sequence_ids": self.sequence_ids, "video_ids": self.video_ids,
                                   "skipped": self.skipped, "segmentation": self.segmentation}),
                  **{f"failure_tile_{i}": tile for i, tile in enumerate(self.failure_tiles)})
@@ -117,12 +123,14 @@ class MaskSet:
             return cls(z["features"], z["sequence_index"], z["video_index"], z["frame_index"], z["category"],
                        z["instance"], z["thumbnails"], meta["sequence_ids"], meta["video_ids"],
                        meta["skipped"], meta["segmentation"], tiles,
-                       z["mid_level"] if "mid_level" in z.files else None)
+                       z["mid_level"] if "mid_level" in z.files else None,
+                       z["shape"] if "shape" in z.files else None)
 
 
 @dataclass
 class _OpenVideo:
-    """A video being read: its tracks (each mask's payload is (crop, thumbnail, category, instance)) and the
+    """A video being read: its tracks (each mask's payload is (crop, thumbnail, category, instance, depth-shape
+    columns or None)) and the
     sequences closed so far, featurized together when the video ends."""
 
     tracks: VideoTracks
@@ -167,6 +175,10 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     min_sequence_length : shorter tracked sequences (a mask seen in a few frames
         is usually clutter or a segmentation flicker) are dropped and counted;
         with ``track_by_instance`` the data set's own sequences need only 2 frames.
+    Each mask's depth-shape columns (services.segmenter.shape) are computed
+    from the frame's depth, as the live segmenter does, where the extractor's
+    layout carries them (common.descriptors.carries_shape); all 0 for a frame
+    without depth.
     Frames that cannot be used (no depth for "auto", no ground truth for
     "given", no valid depth pixel) are skipped and counted in ``skipped``.
     """
@@ -180,6 +192,9 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     pending_crops: list[np.ndarray] = []
     features: list[np.ndarray] = []
     rows: list[tuple[int, int, int, int, int]] = []  # sequence, video, frame, category, instance
+    shapes: list[np.ndarray] = []
+    # depth-shape columns ride with the listed layouts' features, as the live featurizer appends them
+    with_shape = carries_shape(extractor.name)
     thumbnails: list[np.ndarray] = []
     sequence_ids: list[str] = []
     video_ids: list[str] = []
@@ -212,9 +227,11 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
         for sequence, payloads in state.closed:
             s = len(sequence_ids)
             sequence_ids.append(sequence.sequence_id)
-            for segment, (crop, thumb, category, instance) in zip(sequence.segments, payloads):
+            for segment, (crop, thumb, category, instance, shape) in zip(sequence.segments, payloads):
                 pending_crops.append(crop)
                 thumbnails.append(thumb)
+                if with_shape:
+                    shapes.append(shape)
                 rows.append((s, video, segment.frame_index, category, instance))
         flush_features()
 
@@ -267,11 +284,13 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
                 if len(quality_segments) >= 200:
                     flush_quality()
         payloads = []
-        for segment, instance in labelled:
+        shape = (segment_shape_columns(frame, [s for s, _ in labelled]) if with_shape
+                 else [None] * len(labelled))
+        for (segment, instance), columns in zip(labelled, shape):
             crop = crop_segment(frame.color, segment, context=crop_context)
             thumb = cv2.resize(crop, (THUMBNAIL, THUMBNAIL), interpolation=cv2.INTER_AREA)
             category = gt.instance_category.get(instance, -1) if (gt is not None and instance > 0) else -1
-            payloads.append((crop, thumb, int(category), int(instance) if instance > 0 else -1))
+            payloads.append((crop, thumb, int(category), int(instance) if instance > 0 else -1, columns))
         try:
             state.closed.extend(state.tracks.add(frame.index, [s for s, _ in labelled], payloads,
                                                  [i for _, i in labelled]))
@@ -303,7 +322,8 @@ def collect_masks(frames: Iterable[tuple[Frame, GroundTruth | None]], segmentati
     phi, mid_level = split_mid_level(np.concatenate(features).astype(np.float32), extractor.name)
     return MaskSet(np.ascontiguousarray(phi), table[:, 0], table[:, 1], table[:, 2], table[:, 3], table[:, 4],
                    np.stack(thumbnails), sequence_ids, video_ids, dict(skipped), quality, [tile for _, tile in worst],
-                   np.ascontiguousarray(mid_level))
+                   np.ascontiguousarray(mid_level),
+                   np.stack(shapes).astype(np.float32) if with_shape else None)
 
 
 def _trained_embedding(masks: MaskSet, triplets: Triplets, params: TrainParams, seed: int) -> np.ndarray:
@@ -343,7 +363,8 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
         return deepcluster_labels(masks.features, n_categories, seed=seed)
     if method == "features-sequence-spectral":   # the partition on Phi itself (and the mid-level columns): no graph
         return label_masks(masks.features, masks.sequence_index, n_categories, seed, "sequence-spectral",
-                           partition=params.partition, graph_weights=graph.weights, mid_level=masks.mid_level)
+                           partition=params.partition, graph_weights=graph.weights, mid_level=masks.mid_level,
+                           shape=masks.shape)
     if method == "tracking":
         triplets = tracking_triplets(masks.video_of_sequence, n, seed=seed)
     elif method == "transitive":
@@ -372,7 +393,8 @@ def method_labels(method: str, masks: MaskSet, graph: SequenceGraph, binary_grap
         # --cancel-false-negatives, likely false negatives left out in its second half), then the sequences
         # partitioned on Gamma beside the mid-level columns, each mask taking its sequence's label
         return label_masks(trained[gamma], masks.sequence_index, n_categories, seed, "sequence-spectral",
-                           partition=params.partition, graph_weights=our_graph.weights, mid_level=masks.mid_level)
+                           partition=params.partition, graph_weights=our_graph.weights, mid_level=masks.mid_level,
+                           shape=masks.shape)
     return category_labels(trained[gamma], n_categories, seed=seed, n_init=params.kmeans_n_init)
 
 

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
+from common.descriptors import SHAPE_COLUMNS, carries_shape
 from common.params import param
 from common.types import Frame, Segment
 from services.featurizer.crops import crop_segment
@@ -86,6 +87,24 @@ def featurize(pairs: Sequence[tuple[np.ndarray, Segment]], extractor: FeatureExt
             out[start:start + len(chunk)] = features
             bar.update(len(chunk))
     return out
+
+
+def frame_features(color: np.ndarray, segments: Sequence[Segment], extractor: FeatureExtractor,
+                   shape: np.ndarray | None = None, context: float = 0.1) -> np.ndarray:
+    """(n, extractor.dim [+ SHAPE_COLUMNS]) float32 vectors of one frame's segments, as the live featurizer
+    sends them: the extractor's features, then the segments' depth-shape columns ``shape`` (from the segmenter)
+    where they came and the extractor's layout is listed (common.descriptors), so that every consumer can
+    split them off again. ``rws eval`` computes the same columns itself (rws.evaluate.collect_masks)."""
+    if segments:
+        features = featurize([(color, s) for s in segments], extractor, context=context)
+    else:
+        features = np.zeros((0, extractor.dim), dtype=np.float32)
+    if shape is not None and carries_shape(extractor.name):
+        shape = np.asarray(shape, dtype=np.float32)
+        if shape.shape != (len(segments), SHAPE_COLUMNS):
+            raise ValueError(f"{shape.shape} depth-shape columns for {len(segments)} segments")
+        features = np.concatenate([features, shape], axis=1)
+    return features
 
 
 def featurize_segments(frames_by_key: Mapping[tuple[str, int], Frame], segments: Iterable[Segment],

@@ -1,4 +1,5 @@
-"""Featurizer process: the masks of a frame in, their generic features Phi out (wiring only).
+"""Featurizer process: the masks of a frame in, their generic features Phi out, with the mid-level and
+depth-shape columns after them (wiring only).
 
 Crops and features are the offline path's own (``featurize``: ``crop_segment``
 then the extractor), so live and offline features agree. Input segments and
@@ -10,13 +11,12 @@ import argparse
 import sys
 import time
 
-import numpy as np
 
 from common.params import add_params, params_from_args
 from common.threads import COMPUTE
 from common.runtime import FEATURES_CACHE, SEGMENTS_CACHE, Received, Service, add_service_arguments, run_service
 from common.wire import FeatureBatch, append_trace, decode_segments, encode_features
-from services.featurizer.featurize import FeaturizerParams, extractor_from_params, featurize
+from services.featurizer.featurize import FeaturizerParams, extractor_from_params, frame_features
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,11 +40,7 @@ class FeaturizerWiring:
 
     def on_segments(self, received: Received) -> None:
         message = decode_segments(received.payload)
-        if message.segments:
-            features = featurize([(message.color, s) for s in message.segments], self.extractor,
-                                 context=self.crop_context)
-        else:
-            features = np.zeros((0, self.extractor.dim), dtype=np.float32)
+        features = frame_features(message.color, message.segments, self.extractor, message.shape, self.crop_context)
         batch = FeatureBatch(message.camera_id, message.video_id, message.index, message.timestamp_ns,
                              self.extractor.name, message.segments, features)
         publisher = self.service.publisher("features", self.service.keys.features(message.camera_id),

@@ -52,6 +52,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 from scipy import sparse
 
+from common.descriptors import SHAPE_COLUMNS
 from common.store import GrowableRows
 from common.types import Triplets
 from common.validation import check_features
@@ -66,8 +67,8 @@ from services.grapher.sampling import mask_triplets, partial_tracks, random_walk
 
 # 2: the sparse graph's pair list; 3: the mid-level columns; 4: the graph on them (GraphParams.columns
 # "agreement"), rebuilt from the mid-level columns when an older state is read
-STATE_VERSION = 4
-READABLE_VERSIONS = (1, 2, 3, 4)
+STATE_VERSION = 5     # 5: the masks' depth-shape columns
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 AGREEMENT_PREFIX = "agreement_"    # the mid-level graph's arrays in a saved state
 
 
@@ -217,16 +218,33 @@ class LabelInputs:
     mask_sequence: np.ndarray   # (n_masks,) int64
     n_sequences: int
     mid_level: np.ndarray | None = None    # (n_masks, m) float32, the featurizer's mid-level columns
+    shape: np.ndarray | None = None        # (n_masks, SHAPE_COLUMNS) float32, the depth-shape columns
 
 
 def partition_labels(embeddings: np.ndarray, mask_sequence: np.ndarray, n_sequences: int, n_categories: int,
                      seed: int, n_init: int = 10, method: str = "sequence-spectral",
-                     mid_level: np.ndarray | None = None) -> SequenceLabels:
+                     mid_level: np.ndarray | None = None, shape: np.ndarray | None = None) -> SequenceLabels:
     """K categories of the embedded masks (``method``: one of labels.LABELLINGS, as offline; the sequence
-    partition joins ``mid_level`` to the embeddings, as offline) and each sequence's majority, in the labeller's
-    own ids. Reads only its arguments, so it may run on another thread."""
-    masks = label_masks(embeddings, mask_sequence, n_categories, seed, method, n_init=n_init, mid_level=mid_level)
+    partition joins ``mid_level`` and the depth-shape columns ``shape`` to the embeddings, as offline) and each
+    sequence's majority, in the labeller's own ids. Reads only its arguments, so it may run on another thread."""
+    masks = label_masks(embeddings, mask_sequence, n_categories, seed, method, n_init=n_init, mid_level=mid_level,
+                        shape=shape)
     return SequenceLabels(masks, sequence_labels(masks, mask_sequence, n_sequences))
+
+
+def checked_shape(shape: np.ndarray | None, n_masks: int, sequence_id: str) -> np.ndarray:
+    """(n_masks, SHAPE_COLUMNS) float32 depth-shape columns of one sequence, zeros ("not described") for None;
+    ValueError naming the sequence for a wrong shape, a value that is not finite or a flag that is not 0 or 1."""
+    if shape is None:
+        return np.zeros((n_masks, SHAPE_COLUMNS), np.float32)
+    shape = np.asarray(shape, dtype=np.float32)
+    if shape.shape == (n_masks, 0):
+        return np.zeros((n_masks, SHAPE_COLUMNS), np.float32)
+    if shape.shape != (n_masks, SHAPE_COLUMNS):
+        raise ValueError(f"sequence {sequence_id}: {shape.shape} depth-shape columns for {n_masks} masks")
+    if not np.all(np.isfinite(shape)) or not np.isin(shape[:, 0], (0.0, 1.0)).all():
+        raise ValueError(f"sequence {sequence_id}: depth-shape columns not finite, or a flag not 0 or 1")
+    return shape
 
 
 class IncrementalGraph:
@@ -247,6 +265,7 @@ class IncrementalGraph:
         self._row: dict[str, int] = {}
         self._features: GrowableRows | None = None          # (n_masks, d) float32: Phi
         self._mid_level: GrowableRows | None = None         # (n_masks, m) float32: only the partition reads it
+        self._shape = GrowableRows((SHAPE_COLUMNS,), np.float32)    # (n_masks, 12) depth-shape: the partition's too
         self._mask_sequence = GrowableRows((), np.int64)    # (n_masks,) sequence row of each mask
         self._lengths = GrowableRows((), np.int64)          # (n_sequences,) masks per sequence
         self._cluster = GrowableRows((), np.int64)          # (n_masks,) global cluster of each mask
@@ -297,6 +316,11 @@ class IncrementalGraph:
         return self._mid_level.view if self._mid_level is not None else np.zeros((self.n_masks, 0), np.float32)
 
     @property
+    def shape(self) -> np.ndarray:
+        """(n_masks, SHAPE_COLUMNS) depth-shape columns of the masks (all 0 for those sent without them)."""
+        return self._shape.view
+
+    @property
     def mask_sequence(self) -> np.ndarray:
         return self._mask_sequence.view
 
@@ -330,11 +354,13 @@ class IncrementalGraph:
     # ------------------------------------------------------------ updates
 
     def add(self, items: list[tuple]) -> int:
-        """Add sequences given as (sequence_id, camera_id, video_id, features (n_i, d)[, mid_level (n_i, m)]).
+        """Add sequences given as (sequence_id, camera_id, video_id, features (n_i, d)[, mid_level (n_i, m)[,
+        shape (n_i, SHAPE_COLUMNS)]]).
 
         ``features`` are Phi, which the graph is built on; ``mid_level`` the
-        featurizer's mid-level columns (common.descriptors), kept for the
-        partition only (none: m = 0). Sequences already known are skipped (a
+        featurizer's mid-level columns (common.descriptors) and ``shape`` the
+        masks' depth-shape columns, both kept for the partition only (none:
+        m = 0; no shape: zero rows, "not described"). Sequences already known are skipped (a
         replay after a restart). Returns how many were added. Raises
         ValueError for features that are not finite or not of the graph's
         dimensions.
@@ -345,6 +371,7 @@ class IncrementalGraph:
                 continue
             features = check_features(features, f"features of sequence {sequence_id}")
             mid = np.zeros((len(features), 0), np.float32) if not rest or rest[0] is None else np.asarray(rest[0])
+            shape = checked_shape(rest[1] if len(rest) > 1 else None, len(features), sequence_id)
             if mid.ndim != 2 or len(mid) != len(features):
                 raise ValueError(f"sequence {sequence_id}: {mid.shape} mid-level columns for {len(features)} masks")
             if mid.shape[1]:
@@ -356,12 +383,12 @@ class IncrementalGraph:
             if fresh and dims != (fresh[0][3].shape[1], fresh[0][4].shape[1]):
                 raise ValueError(f"sequence {sequence_id}: features differ in dimension within one batch")
             seen.add(sequence_id)
-            fresh.append((sequence_id, camera_id, video_id, features, mid.astype(np.float32, copy=False)))
+            fresh.append((sequence_id, camera_id, video_id, features, mid.astype(np.float32, copy=False), shape))
         if not fresh:
             return 0
         start = self.n_sequences
-        new_features = np.concatenate([f for *_, f, _ in fresh])
-        lengths = np.array([len(f) for *_, f, _ in fresh], dtype=np.int64)
+        new_features = np.concatenate([f for *_, f, _, _ in fresh])
+        lengths = np.array([len(f) for *_, f, _, _ in fresh], dtype=np.int64)
         local_sequence = np.repeat(np.arange(len(fresh)), lengths)
         if self._features is None:
             self._features = GrowableRows((new_features.shape[1],), np.float32)
@@ -373,14 +400,15 @@ class IncrementalGraph:
             self.camera_ids.append(camera_id)
             self.video_ids.append(video_id)
         self._features.append(new_features)
-        self._mid_level.append(np.concatenate([m for *_, m in fresh]))
+        self._mid_level.append(np.concatenate([m for *_, m, _ in fresh]))
+        self._shape.append(np.concatenate([shape for *_, shape in fresh]))
         self._mask_sequence.append(local_sequence + start)
         self._lengths.append(lengths)
         self._viewpoints.append(viewpoint_centroids(new_features, local_sequence, len(fresh),
                                                     self.params.n_viewpoints, seed=self.seed))
         if self._mid_graph is not None and fresh[0][4].shape[1]:
             self._mid_graph.add([(sequence_id, camera_id, video_id, mid)
-                                 for sequence_id, camera_id, video_id, _, mid in fresh])
+                                 for sequence_id, camera_id, video_id, _, mid, _ in fresh])
         if self.is_sparse or use_sparse(self.n_sequences, self.params):
             self._add_sparse(start, new_features, local_sequence, len(fresh))
             return len(fresh)
@@ -520,7 +548,7 @@ class IncrementalGraph:
 
     def label_inputs(self) -> LabelInputs:
         """The masks and sequences as they stand, for a refresh that runs while the graph grows."""
-        return LabelInputs(self.features, self.mask_sequence, self.n_sequences, self.mid_level)
+        return LabelInputs(self.features, self.mask_sequence, self.n_sequences, self.mid_level, self.shape)
 
     def install_labels(self, fresh: SequenceLabels) -> SequenceLabels:
         """Make ``fresh`` (labels of the first len(fresh.sequence_labels) sequences) the current labels, renamed
@@ -542,7 +570,7 @@ class IncrementalGraph:
         if len(embeddings) != self.n_masks:
             raise ValueError(f"{len(embeddings)} embeddings for {self.n_masks} masks")
         return self.install_labels(partition_labels(embeddings, self.mask_sequence, self.n_sequences, n_categories,
-                                                    seed, n_init, method, self.mid_level))
+                                                    seed, n_init, method, self.mid_level, self.shape))
 
     # ------------------------------------------------------------ persistence
 
@@ -562,7 +590,8 @@ class IncrementalGraph:
                 "video_ids": self.video_ids, "fitted_masks": self._fitted_masks, "refits": self.refits,
                 "extra": extra or {}}
         empty = np.zeros(0)
-        arrays = {"features": self.features, "mid_level": self.mid_level, "mask_sequence": self.mask_sequence, "lengths": self.mask_counts,
+        arrays = {"features": self.features, "mid_level": self.mid_level, "shape": self.shape,
+                  "mask_sequence": self.mask_sequence, "lengths": self.mask_counts,
                   "cluster": self.cluster_ids,
                   "centroids": self._centroids if self._centroids is not None else empty,
                   "viewpoints": self.viewpoints,
@@ -606,6 +635,9 @@ class IncrementalGraph:
             graph._features = GrowableRows(arrays["features"].shape[1:], np.float32, arrays["features"])
             mid = arrays.get("mid_level", np.zeros((len(arrays["features"]), 0), np.float32))   # none before v3
             graph._mid_level = GrowableRows(mid.shape[1:], np.float32, mid)
+            # none before the depth-shape columns: every mask "not described"
+            shape = arrays.get("shape", np.zeros((len(arrays["features"]), SHAPE_COLUMNS), np.float32))
+            graph._shape = GrowableRows((SHAPE_COLUMNS,), np.float32, shape)
             graph._viewpoints = GrowableRows(arrays["viewpoints"].shape[1:], np.float32, arrays["viewpoints"])
             graph._mask_sequence = GrowableRows((), np.int64, arrays["mask_sequence"])
             graph._lengths = GrowableRows((), np.int64, arrays["lengths"])

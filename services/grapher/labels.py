@@ -75,18 +75,20 @@ LABELLINGS = ("sequence-spectral", "mask-kmeans")
 
 def label_masks(embeddings: np.ndarray, sequence_index: np.ndarray, n_categories: int, seed: int = 0,
                 method: str = "sequence-spectral", n_init: int = 10, partition: PartitionParams = PartitionParams(),
-                graph_weights: np.ndarray | None = None, mid_level: np.ndarray | None = None) -> np.ndarray:
+                graph_weights: np.ndarray | None = None, mid_level: np.ndarray | None = None,
+                shape: np.ndarray | None = None) -> np.ndarray:
     """(n_masks,) category of every embedded mask by one of :data:`LABELLINGS` (see the module docstring).
 
     ``n_init`` is mask-kmeans's number of restarts; ``partition``,
     ``graph_weights`` (the sequence graph W, used when partition.graph_weight
-    > 0) and ``mid_level`` (the featurizer's mid-level columns of each mask,
-    joined to the embeddings, partition.mid_level_weight) are
-    sequence-spectral's.
+    > 0), ``mid_level`` (the featurizer's mid-level columns of each mask,
+    joined to the embeddings, partition.mid_level_weight) and ``shape`` (each
+    mask's depth-shape columns, partition.shape_weight) are sequence-spectral's.
     """
     if method == "mask-kmeans":
         return category_labels(embeddings, n_categories, seed=seed, n_init=n_init)
     if method == "sequence-spectral":
         from services.grapher.partition import sequence_partition
-        return sequence_partition(embeddings, sequence_index, n_categories, seed, graph_weights, partition, mid_level)
+        return sequence_partition(embeddings, sequence_index, n_categories, seed, graph_weights, partition, mid_level,
+                                  shape)
     raise ValueError(f"unknown labelling {method!r}; choose from {', '.join(LABELLINGS)}")

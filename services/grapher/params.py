@@ -109,6 +109,14 @@ class PartitionParams:
              "Gamma (or Phi) in the partition, each part centred and scaled to unit mean squared norm; 0: Gamma "
              "alone. 1 on the development sets (0.5 and 1.5 were worse on fruits360; README, \"Mid-level features "
              "in the sequence partition\")")
+    shape_weight: float = param(
+        0.5, type=non_negative_float,
+        help="weight of the depth-shape columns (the logs of the mask's three principal extents and its D2 "
+             "distance histogram, from its back-projected depth; services.segmenter.shape) beside Gamma and the "
+             "mid-level columns in the partition, scaled the same way; masks without depth take their "
+             "sequence's (or all masks') mean, and data without depth are partitioned as before; 0: off. 0.5 "
+             "on the synthetic turntables and kept on the tabletop, which it was not chosen on; no real data set "
+             "here has depth (README, \"Depth-shape columns in the partition\")")
     n_init: int = param(10, type=positive_int, help="k-means restarts on the spectral embedding")
     dense_partition_max_sequences: int = param(
         PARTITION_DENSE_MAX_SEQUENCES, type=positive_int,

@@ -70,6 +70,7 @@ from sklearn.cluster import KMeans
 from sklearn.metrics import adjusted_rand_score
 from sklearn.neighbors import NearestNeighbors
 
+from common.descriptors import SHAPE_COLUMNS
 from common.validation import check_features
 from services.grapher.params import PartitionParams
 
@@ -199,35 +200,78 @@ def _unit_scaled(x: np.ndarray) -> np.ndarray:
     return x / max(float(np.sqrt(np.mean(np.sum(x * x, axis=1)))), 1e-12)
 
 
-def joint_embedding(embeddings: np.ndarray, mid_level: np.ndarray, weight: float = 1.0) -> np.ndarray:
-    """(n, d + m) float32 [u(embeddings), weight u(mid_level)], u centring a part and scaling it to unit mean
-    squared norm: each part weighs the same whatever its width and scale (Gamma's 128 columns, Phi's 1280, the
-    mid-level 112). Where ``mid_level`` has no column or ``weight`` is 0, ``embeddings`` unchanged.
+def joint_embedding(embeddings: np.ndarray, mid_level: np.ndarray, weight: float = 1.0,
+                    shape: np.ndarray | None = None, shape_weight: float = 0.0) -> np.ndarray:
+    """(n, d + m [+ s]) float32 [u(embeddings), weight u(mid_level)[, shape_weight u(shape)]], u centring a part
+    and scaling it to unit mean squared norm: each part weighs the same whatever its width and scale (Gamma's 128
+    columns, Phi's 1280, the mid-level 112, the 11 depth-shape values). A part with no column or weight 0 is left
+    out; where both are, ``embeddings`` unchanged. ``shape`` are filled depth-shape values
+    (:func:`filled_shape`), not the wire's columns with their flag.
 
     Why: Gamma (trained to pull one object's views together) and Phi (the last layer, trained for ImageNet's
     classes) both describe what the object is taken for; the mean of an earlier stage's map describes its parts
     and surface, which separates similar categories that the last layer confuses. On fruits360 it raises the
-    leave-one-instance-out 1-NN accuracy of sequence descriptors from 68.2 (Phi) to 75.8 (README)."""
+    leave-one-instance-out 1-NN accuracy of sequence descriptors from 68.2 (Phi) to 75.8 (README). Depth says
+    what colour cannot: a plate and a bowl seen from above, a can and a mug of one colour (README)."""
     embeddings = check_features(embeddings, "embeddings")
-    mid_level = np.asarray(mid_level)
-    if mid_level.ndim != 2 or len(mid_level) != len(embeddings):
-        raise ValueError(f"mid_level must be (n_masks, m) with n_masks = {len(embeddings)}, got {mid_level.shape}")
-    if mid_level.shape[1] == 0 or weight == 0:
+    parts = []
+    for name, said, columns, w in (("mid_level", "mid-level", mid_level, weight),
+                                   ("shape", "depth-shape", shape, shape_weight)):
+        if columns is None:
+            continue
+        columns = np.asarray(columns)
+        if columns.ndim != 2 or len(columns) != len(embeddings):
+            raise ValueError(f"{name} must be (n_masks, m) with n_masks = {len(embeddings)}, got {columns.shape}")
+        if columns.shape[1] == 0 or w == 0:
+            continue
+        if not 0 < w < np.inf:
+            raise ValueError(f"the {said} weight must be finite and >= 0, got {w!r}")
+        parts.append(w * _unit_scaled(check_features(columns, name)))
+    if not parts:
         return embeddings
-    if not 0 < weight < np.inf:
-        raise ValueError(f"the mid-level weight must be finite and >= 0, got {weight!r}")
-    mid_level = check_features(mid_level, "mid_level")
-    return np.concatenate([_unit_scaled(embeddings), weight * _unit_scaled(mid_level)], axis=1).astype(np.float32)
+    return np.concatenate([_unit_scaled(embeddings)] + parts, axis=1).astype(np.float32)
+
+
+def filled_shape(shape: np.ndarray, sequence_index: np.ndarray) -> np.ndarray | None:
+    """(n_masks, SHAPE_COLUMNS - 1) depth-shape values of every mask from the columns ``shape`` (flag first,
+    common.descriptors), or None where no mask was described (no depth: the partition goes on without them).
+
+    A mask that was not described (too few depth pixels) takes the mean of the described masks of its
+    sequence (the same object), so it adds nothing its sequence's other masks do not say, or of all
+    described masks where its sequence has none, so it sits at the centre of the values."""
+    shape = np.asarray(shape, dtype=np.float64)
+    sequence_index = np.asarray(sequence_index, dtype=np.int64)
+    if shape.ndim != 2 or shape.shape[1] != SHAPE_COLUMNS or len(shape) != len(sequence_index):
+        raise ValueError(f"depth-shape columns must be (n_masks, {SHAPE_COLUMNS}) with n_masks = "
+                         f"{len(sequence_index)}, got {shape.shape}")
+    if not np.all(np.isfinite(shape)):
+        raise ValueError("depth-shape columns hold NaN or infinite values")
+    described = shape[:, 0] > 0.5
+    if not described.any():
+        return None
+    values = shape[:, 1:].copy()
+    if described.all():
+        return values
+    n_sequences = int(sequence_index.max()) + 1
+    sums = np.zeros((n_sequences, values.shape[1]))
+    np.add.at(sums, sequence_index[described], values[described])
+    counts = np.bincount(sequence_index[described], minlength=n_sequences)
+    means = np.where(counts[:, None] > 0, sums / np.maximum(counts, 1)[:, None], values[described].mean(axis=0))
+    values[~described] = means[sequence_index[~described]]
+    return values
 
 
 def sequence_partition(embeddings: np.ndarray, sequence_index: np.ndarray, n_categories: int, seed: int = 0,
                        graph_weights: np.ndarray | None = None, params: PartitionParams = PartitionParams(),
-                       mid_level: np.ndarray | None = None) -> np.ndarray:
+                       mid_level: np.ndarray | None = None, shape: np.ndarray | None = None) -> np.ndarray:
     """(n_masks,) category of every mask: its sequence's label from spectral clustering of the sequences.
 
     ``embeddings`` (n_masks, d) are Gamma(Phi) (or Phi); ``mid_level``
     (n_masks, m) the featurizer's mid-level columns, joined to them with
-    params.mid_level_weight (:func:`joint_embedding`) where given;
+    params.mid_level_weight (:func:`joint_embedding`) where given; ``shape``
+    (n_masks, SHAPE_COLUMNS) each mask's depth-shape columns, filled
+    (:func:`filled_shape`) and joined with params.shape_weight where any mask
+    was described;
     ``graph_weights`` the
     sequence graph W (n_sequences, n_sequences; dense or sparse), used when
     params.graph_weight > 0. Up to params.dense_partition_max_sequences sequences the
@@ -236,8 +280,10 @@ def sequence_partition(embeddings: np.ndarray, sequence_index: np.ndarray, n_cat
     only, so no n x n array is made.
     """
     sequence_index = np.asarray(sequence_index, dtype=np.int64)
-    if mid_level is not None:
-        embeddings = joint_embedding(embeddings, mid_level, params.mid_level_weight)
+    values = (filled_shape(shape, sequence_index)
+              if shape is not None and np.shape(shape)[1] and params.shape_weight > 0 else None)
+    if mid_level is not None or values is not None:
+        embeddings = joint_embedding(embeddings, mid_level, params.mid_level_weight, values, params.shape_weight)
     z = sequence_descriptors(embeddings, sequence_index)
     dense = len(z) <= params.dense_partition_max_sequences
     affinity = knn_affinity(z, params.n_neighbors) if dense else sparse_knn_affinity(z, params.n_neighbors)

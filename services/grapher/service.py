@@ -50,7 +50,7 @@ import numpy as np
 import zenoh
 
 from common.codec import OUT_OF_RANGE, MessageError
-from common.descriptors import split_mid_level
+from common.descriptors import split_columns
 from common.journal import Journal, JournalRecord
 from common.params import (KEEP, RESET, add_params, add_state_arguments, flags, param, params_from_args,
                            non_negative_int, parse_categories, positive_int, resolve_saved_state,
@@ -139,7 +139,7 @@ def compute_labels(inputs: LabelInputs, projection, k: int | None, args: argpars
     with timed("refresh labels"):
         embeddings = embed(projection, inputs.features) if projection is not None else inputs.features
         return int(k), partition_labels(embeddings, inputs.mask_sequence, inputs.n_sequences, int(k), args.seed,
-                                        args.kmeans_n_init, args.labelling, inputs.mid_level)
+                                        args.kmeans_n_init, args.labelling, inputs.mid_level, inputs.shape)
 
 
 @dataclass
@@ -264,8 +264,8 @@ class GrapherWiring:
                              f"this graph holds {self.extractor!r} features")
         refits = self.graph.refits
         with self.service.timed("add to graph"):
-            phi, mid_level = split_mid_level(message.features, message.extractor)
-            self.graph.add([(sequence.sequence_id, message.camera_id, sequence.video_id, phi, mid_level)])
+            phi, mid_level, shape = split_columns(message.features, message.extractor)
+            self.graph.add([(sequence.sequence_id, message.camera_id, sequence.video_id, phi, mid_level, shape)])
         if self.graph.refits > refits:
             self.service.info["last_refit_masks"] = self.graph.n_masks
         self.extractor = message.extractor

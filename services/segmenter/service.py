@@ -27,6 +27,7 @@ from common.wire import append_trace, encode_segments, split_frame
 from common.workers import OrderedPool
 from services.segmenter.parallel import segment_in_worker, start_worker
 from services.segmenter.segment import SegmenterParams, segment_frame
+from services.segmenter.shape import segment_shape_columns
 
 log = logging.getLogger(__name__)
 
@@ -105,7 +106,8 @@ class SegmenterWiring:
     def publish(self, frame: Frame, packed_color, received: Received, segments: list[Segment]) -> None:
         publisher = self.service.publisher("segments", self.service.keys.segments(frame.camera_id), reliable=True,
                                            cache=SEGMENTS_CACHE)
-        publisher.put(encode_segments(frame, packed_color, segments),
+        # the depth-shape columns are computed here, where the depth is, for the partition at the end of the line
+        publisher.put(encode_segments(frame, packed_color, segments, segment_shape_columns(frame, segments)),
                       append_trace(received.attachment, "segmenter", received.received_ns, received.started_ns,
                                    time.time_ns()))
         self.service.info["frames_segmented"] = self.service.info.get("frames_segmented", 0) + 1

@@ -30,6 +30,7 @@ def test_given_segmentation_gives_one_sequence_per_turntable_video(tiny_recordin
     masks = collect_masks(iter_recording(tiny_recording), "given", make_extractor("hog-color"), min_sequence_length=2)
     assert len(masks.video_ids) == 12 and len(masks.sequence_ids) == 12
     assert len(masks.features) == 60
+    assert masks.shape.shape == (60, 0)    # hog-color's vectors carry no depth-shape columns, live or offline
     # every sequence holds one instance, and its category is that instance's
     for s in range(12):
         assert len(set(masks.instance[masks.sequence_index == s])) == 1
@@ -170,8 +171,12 @@ def test_weighted_graph_beats_kmeans_end_to_end(tmp_path):
     assert len(masks.features) == 240 and len(masks.sequence_ids) == 24
     # Phi and the mid-level columns the featurizer sends after it, apart; both kept by the cache file
     assert masks.features.shape[1] == 1280 and masks.mid_level.shape == (240, 112)
+    # and each mask's depth-shape columns (services.segmenter.shape), computed from the recording's depth
+    assert masks.shape.shape == (240, 12) and masks.shape[:, 0].mean() > 0.9
     masks.save(str(tmp_path / "masks.npz"))
-    np.testing.assert_array_equal(MaskSet.load(str(tmp_path / "masks.npz")).mid_level, masks.mid_level)
+    back = MaskSet.load(str(tmp_path / "masks.npz"))
+    np.testing.assert_array_equal(back.mid_level, masks.mid_level)
+    np.testing.assert_array_equal(back.shape, masks.shape)
     scores, _, _ = run_methods(masks, 4, seeds=[0, 1], params=MethodParams(n_triplets=5000),
                                methods=["kmeans", "rws-weighted"])
     assert scores["rws-weighted"]["acc"]["mean"] > scores["kmeans"]["acc"]["mean"]

@@ -53,6 +53,21 @@ def test_segments_outside_the_image_are_rejected():
         decode_segments(encode_segments(decoded, packed, big))
 
 
+def test_segments_carry_their_depth_shape_columns_checked():
+    f = frame()
+    decoded, packed = split_frame(encode_frame(f, "raw"))
+    assert decode_segments(encode_segments(decoded, packed, segments())).shape is None     # none sent
+    shape = np.zeros((2, 12), np.float32)
+    shape[0] = [1, -3, -4, -5] + [0.125] * 8
+    message = decode_segments(encode_segments(decoded, packed, segments(), shape))
+    np.testing.assert_array_equal(message.shape, shape)
+    for bad, match in ((shape[:, :11], "12 columns"), (shape[:1], "12 columns"),
+                       (np.where(np.arange(12) == 3, np.nan, shape).astype(np.float32), "NaN"),
+                       (np.where(np.arange(12) == 0, 2.0, shape).astype(np.float32), "0 or 1")):
+        with pytest.raises(MessageError, match=match):
+            decode_segments(encode_segments(decoded, packed, segments(), bad))
+
+
 def test_feature_batch_round_trip_and_nan_rejection():
     batch = FeatureBatch("cam0", "v", 3, 99, "hog-color", segments(), features(2))
     back = decode_features(encode_features(batch))

@@ -309,3 +309,20 @@ def test_featurize_rejects_non_finite_features():
     frame, segment = _frame(), _l_shaped_segment()
     with pytest.raises(ValueError, match="non-finite"):
         featurize([(frame, segment)] * 2, _NaNExtractor())
+
+
+def test_frame_features_append_the_segmenters_depth_shape_columns_to_listed_layouts_only(lite0):
+    from services.featurizer.featurize import frame_features, featurize
+    color, segment = _frame(), _l_shaped_segment()
+    shape = np.zeros((2, 12), np.float32)
+    shape[0] = [1, -3, -3.5, -6] + [0.125] * 8
+    vectors = frame_features(color, [segment, segment], lite0, shape)
+    assert vectors.shape == (2, lite0.dim + 12)
+    np.testing.assert_array_equal(vectors[:, :lite0.dim], featurize([(color, segment)] * 2, lite0))
+    np.testing.assert_array_equal(vectors[:, lite0.dim:], shape)
+    assert frame_features(color, [segment], lite0).shape == (1, lite0.dim)       # none sent: none appended
+    assert frame_features(color, [], lite0, np.zeros((0, 12), np.float32)).shape == (0, lite0.dim + 12)
+    hog = make_extractor("hog-color")
+    assert frame_features(color, [segment], hog, shape[:1]).shape == (1, hog.dim)    # no listed layout
+    with pytest.raises(ValueError, match="depth-shape columns for 1 segments"):
+        frame_features(color, [segment], lite0, shape)

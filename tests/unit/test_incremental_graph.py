@@ -4,6 +4,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from common.descriptors import SHAPE_COLUMNS
 from common.journal import Journal, JournalRecord
 from common.store import FeatureStore
 from common.streams import FrameGaps, SourceGaps
@@ -474,3 +475,39 @@ def test_mid_level_columns_are_kept_beside_the_graph_and_read_by_the_partition(t
 def _same_partition(a, b):
     a, b = np.asarray(a), np.asarray(b)
     return all(len(set(b[a == v])) == 1 for v in set(a)) and len(set(a)) == len(set(b))
+
+
+def test_depth_shape_columns_are_kept_for_the_partition_and_zero_where_none_came(tmp_path):
+    items = sequences()
+    rng = np.random.default_rng(5)
+    mids = [rng.normal(size=(len(f), 3)).astype(np.float32) for *_, f in items]
+    shapes = []
+    for i, (*_, f) in enumerate(items):
+        columns = np.zeros((len(f), SHAPE_COLUMNS), np.float32)
+        if i % 3:                                   # every third sequence came without depth
+            columns[:, 0] = 1
+            columns[:, 1:] = rng.normal(size=(len(f), SHAPE_COLUMNS - 1))
+        shapes.append(None if i % 3 == 0 else columns)
+    graph = incremental([(*item, mid, shape) for item, mid, shape in zip(items, mids, shapes)])
+    plain = incremental([(*item, mid) for item, mid in zip(items, mids)])
+    expected = np.concatenate([np.zeros((len(f), SHAPE_COLUMNS), np.float32) if s is None else s
+                               for (*_, f), s in zip(items, shapes)])
+    np.testing.assert_array_equal(graph.shape, expected)
+    assert not plain.shape.any() and plain.shape.shape == (plain.n_masks, SHAPE_COLUMNS)
+    assert np.array_equal(graph.similarity, plain.similarity)      # the graph is Phi's: shape is not in it
+    np.testing.assert_array_equal(graph.label_inputs().shape, expected)
+    labels = graph.relabel(graph.features, 3, seed=0).mask_labels
+    want = label_masks(graph.features, graph.mask_sequence, 3, 0, mid_level=graph.mid_level, shape=expected)
+    assert _same_partition(labels, want)
+    sid, cam, vid, f = sequences(1, seed=9)[0]
+    bad = np.zeros((len(f), SHAPE_COLUMNS), np.float32)
+    bad[0, 0] = 0.5
+    for wrong, match in ((bad, "flag"), (bad[:, :5], "depth-shape columns for")):
+        with pytest.raises(ValueError, match=match):
+            graph.add([("new", cam, vid, f, np.zeros((len(f), 3), np.float32), wrong)])
+    graph.save(str(tmp_path / "g.npz"))
+    np.testing.assert_array_equal(IncrementalGraph.load(str(tmp_path / "g.npz"))[0].shape, expected)
+    with np.load(str(tmp_path / "g.npz")) as z:     # a state from before them (version 4) reads as undescribed
+        np.savez(str(tmp_path / "old.npz"), **{k: z[k] for k in z.files if k != "shape"})
+    old = IncrementalGraph.load(str(tmp_path / "old.npz"))[0]
+    assert old.shape.shape == (graph.n_masks, SHAPE_COLUMNS) and not old.shape.any()
