@@ -32,11 +32,16 @@ def back_project(depth_m: np.ndarray, valid: np.ndarray, intrinsics: Intrinsics)
     the (H, W) image, in row-major order).
     """
     pixel = np.flatnonzero(valid)
+    return project_pixels(depth_m, pixel, intrinsics), pixel
+
+
+def project_pixels(depth_m: np.ndarray, pixel: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
+    """(N, 3) float64 points in metres of the flat pixel indices ``pixel`` into the (H, W) image, in their order."""
     v, u = np.divmod(pixel, depth_m.shape[1])
     z = depth_m.ravel()[pixel].astype(np.float64)
     x = (u - intrinsics.cx) * z / intrinsics.fx
     y = (v - intrinsics.cy) * z / intrinsics.fy
-    return np.column_stack([x, y, z]), pixel
+    return np.column_stack([x, y, z])
 
 
 def remove_planes(points: np.ndarray, distance_m: float, iterations: int, max_planes: int,

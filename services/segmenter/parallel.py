@@ -6,8 +6,11 @@ this module by name.
 from __future__ import annotations
 
 from common.threads import LIGHT, apply_thread_policy
+import numpy as np
+
 from common.types import Frame, Segment
-from services.segmenter.segment import SegmenterParams, segment_frame
+from services.segmenter.segment import SegmenterParams
+from services.segmenter.shape import segment_and_describe
 
 _params: SegmenterParams | None = None
 
@@ -19,8 +22,9 @@ def start_worker(params: SegmenterParams, threads: int | None) -> None:
     _params = params
 
 
-def segment_in_worker(frame: Frame) -> list[Segment]:
-    """:func:`segment_frame` of ``frame`` with the worker's parameters."""
+def segment_in_worker(frame: Frame) -> tuple[list[Segment], np.ndarray]:
+    """:func:`segment_and_describe` of ``frame`` with the worker's parameters: its segments and their
+    depth-shape columns."""
     if _params is None:
         raise RuntimeError("segment_in_worker runs in a worker started with start_worker")
-    return segment_frame(frame, _params)
+    return segment_and_describe(frame, _params)

@@ -1,4 +1,5 @@
-"""Segmenter process: RGB-D frames in, the masks of each frame out (wiring only; see segment.py).
+"""Segmenter process: RGB-D frames in, the masks of each frame and their depth-shape columns out (wiring only;
+see segment.py and shape.py).
 
 Frames come on ``<ns>/*/frame``, a lossy stream: if this stage falls behind,
 at most ``--max-pending`` frames wait and later ones are dropped here and
@@ -18,6 +19,8 @@ import sys
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from common.params import add_params, non_negative_int, param, params_from_args, positive_int
 from common.runtime import SEGMENTS_CACHE, Received, Service, add_service_arguments, run_service
 from common.streams import FrameGaps
@@ -26,8 +29,8 @@ from common.types import Frame, Segment
 from common.wire import append_trace, encode_segments, split_frame
 from common.workers import OrderedPool
 from services.segmenter.parallel import segment_in_worker, start_worker
-from services.segmenter.segment import SegmenterParams, segment_frame
-from services.segmenter.shape import segment_shape_columns
+from services.segmenter.segment import SegmenterParams
+from services.segmenter.shape import segment_and_describe
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +83,7 @@ class SegmenterWiring:
         self.service.counters.drop("frames", "never arrived (holes in frame indices)",
                                    self.gaps.observe(frame.video_id, frame.index))
         if self.pool is None:
-            self.publish(frame, packed_color, received, segment_frame(frame, self.params))
+            self.publish(frame, packed_color, received, *segment_and_describe(frame, self.params))
             return
         self.publish_all(self.pool.submit(frame, (frame, packed_color, received)))
 
@@ -96,18 +99,19 @@ class SegmenterWiring:
         for item in done:
             frame, packed_color, received = item.context
             if item.error is None:
-                self.publish(frame, packed_color, received, item.result)
+                self.publish(frame, packed_color, received, *item.result)
             elif isinstance(item.error, ValueError):     # SegmentationError: a frame it cannot use
                 self.service.counters.reject("frames", item.error)
             else:       # a bug, or a worker process that died: logged in full, the frame counted as rejected
                 log.error("segmenting frame %s#%s failed: %r", frame.video_id, frame.index, item.error)
                 self.service.counters.reject("frames", f"{type(item.error).__name__}: {item.error}")
 
-    def publish(self, frame: Frame, packed_color, received: Received, segments: list[Segment]) -> None:
+    def publish(self, frame: Frame, packed_color, received: Received, segments: list[Segment],
+                shape: np.ndarray) -> None:
         publisher = self.service.publisher("segments", self.service.keys.segments(frame.camera_id), reliable=True,
                                            cache=SEGMENTS_CACHE)
-        # the depth-shape columns are computed here, where the depth is, for the partition at the end of the line
-        publisher.put(encode_segments(frame, packed_color, segments, segment_shape_columns(frame, segments)),
+        # with each mask's depth-shape columns, computed here where the depth is, for the partition at the end
+        publisher.put(encode_segments(frame, packed_color, segments, shape),
                       append_trace(received.attachment, "segmenter", received.received_ns, received.started_ns,
                                    time.time_ns()))
         self.service.info["frames_segmented"] = self.service.info.get("frames_segmented", 0) + 1

@@ -21,7 +21,8 @@ import numpy as np
 
 from common.descriptors import SHAPE_COLUMNS
 from common.types import Frame, Intrinsics, Segment
-from services.segmenter.geometry import back_project, depth_metres
+from services.segmenter.geometry import depth_metres, project_pixels
+from services.segmenter.segment import SegmenterParams, segment_frame
 
 MIN_POINTS = 20
 MAX_POINTS = 1500
@@ -38,29 +39,36 @@ def shape_columns(depth_m: np.ndarray, mask: np.ndarray, intrinsics: Intrinsics)
     out = np.zeros(SHAPE_COLUMNS, dtype=np.float32)
     if mask.shape != depth_m.shape:
         raise ValueError(f"mask {mask.shape} and depth {depth_m.shape} differ in shape")
-    valid = mask & (depth_m > 0)
-    if valid.sum() < MIN_POINTS:
+    pixel = np.flatnonzero(mask & (depth_m > 0))
+    if len(pixel) < MIN_POINTS:
         return out
-    z = depth_m[valid]
+    z = depth_m.ravel()[pixel]
     median = float(np.median(z))
     mad = float(np.median(np.abs(z - median))) + 1e-3
-    valid &= np.abs(depth_m - median) < OUTLIER_MADS * mad + OUTLIER_MARGIN_M
-    points, _ = back_project(depth_m, valid, intrinsics)
-    if len(points) < MIN_POINTS:
+    pixel = pixel[np.abs(z - median) < OUTLIER_MADS * mad + OUTLIER_MARGIN_M]
+    if len(pixel) < MIN_POINTS:
         return out
     rng = np.random.default_rng(SEED)
-    if len(points) > MAX_POINTS:
-        points = points[rng.choice(len(points), MAX_POINTS, replace=False)]
+    if len(pixel) > MAX_POINTS:
+        pixel = pixel[rng.choice(len(pixel), MAX_POINTS, replace=False)]
+    points = project_pixels(depth_m, pixel, intrinsics)
     centred = points - points.mean(axis=0)
     variances = np.sort(np.linalg.eigvalsh(centred.T @ centred / len(centred)))[::-1]
     extents = np.sqrt(np.maximum(variances, 1e-8))
     first, second = rng.integers(0, len(points), N_PAIRS), rng.integers(0, len(points), N_PAIRS)
     distances = np.linalg.norm(points[first] - points[second], axis=1) / (4 * extents[0])
-    histogram, _ = np.histogram(np.clip(distances, 0.0, 0.999), bins=D2_BINS, range=(0.0, 1.0))
+    # bins of width 1/8 on [0, 1), the last also holding everything beyond: D2_BINS equal bins of the clipped range
+    histogram = np.bincount(np.minimum((distances * D2_BINS).astype(np.int64), D2_BINS - 1), minlength=D2_BINS)
     out[0] = 1.0
     out[1:4] = np.log(extents)
-    out[4:] = histogram / histogram.sum()
+    out[4:] = histogram / N_PAIRS
     return out
+
+
+def segment_and_describe(frame: Frame, params: SegmenterParams) -> tuple[list[Segment], np.ndarray]:
+    """The segments of ``frame`` and their depth-shape columns: what the segmenter sends for one frame."""
+    segments = segment_frame(frame, params)
+    return segments, segment_shape_columns(frame, segments)
 
 
 def segment_shape_columns(frame: Frame, segments: list[Segment]) -> np.ndarray:

@@ -71,6 +71,7 @@ def test_segmenter_workers_give_the_masks_of_one_process_in_frame_order(tmp_path
     from rws.testing.live import tiny_recording
     from services.segmenter.parallel import segment_in_worker, start_worker
     from services.segmenter.segment import SegmenterParams, segment_frame
+    from services.segmenter.shape import segment_shape_columns
     frames = [f for f, _ in itertools.islice(iter_recording(tiny_recording(tmp_path / "t.mcap", scenes=1)), 6)]
     no_depth = dataclasses.replace(frames[2], depth_mm=None)
     frames.insert(3, no_depth)
@@ -86,9 +87,12 @@ def test_segmenter_workers_give_the_masks_of_one_process_in_frame_order(tmp_path
         if d.context == 3:
             continue
         expected = segment_frame(frame, params)
-        assert d.error is None and len(d.result) == len(expected) > 0
-        for got, want in zip(d.result, expected):
+        segments, shape = d.result
+        assert d.error is None and len(segments) == len(expected) > 0
+        for got, want in zip(segments, expected):
             assert got.box == want.box and np.array_equal(got.mask, want.mask)
+        # and the depth-shape columns the segmenter sends with them
+        np.testing.assert_array_equal(shape, segment_shape_columns(frame, expected))
 
 
 def test_workers_end_with_their_parent_killed(tmp_path):
