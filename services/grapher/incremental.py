@@ -232,14 +232,14 @@ def partition_labels(embeddings: np.ndarray, mask_sequence: np.ndarray, n_sequen
     return SequenceLabels(masks, sequence_labels(masks, mask_sequence, n_sequences))
 
 
-def checked_shape(shape: np.ndarray | None, n_masks: int, sequence_id: str) -> np.ndarray:
-    """(n_masks, SHAPE_COLUMNS) float32 depth-shape columns of one sequence, zeros ("not described") for None;
-    ValueError naming the sequence for a wrong shape, a value that is not finite or a flag that is not 0 or 1."""
+def checked_shape(shape: np.ndarray | None, n_masks: int, sequence_id: str) -> np.ndarray | None:
+    """(n_masks, SHAPE_COLUMNS) float32 depth-shape columns of one sequence, None where none came (None or no
+    column); ValueError naming the sequence for a wrong shape, a value that is not finite or a flag not 0 or 1."""
     if shape is None:
-        return np.zeros((n_masks, SHAPE_COLUMNS), np.float32)
+        return None
     shape = np.asarray(shape, dtype=np.float32)
     if shape.shape == (n_masks, 0):
-        return np.zeros((n_masks, SHAPE_COLUMNS), np.float32)
+        return None
     if shape.shape != (n_masks, SHAPE_COLUMNS):
         raise ValueError(f"sequence {sequence_id}: {shape.shape} depth-shape columns for {n_masks} masks")
     if not np.all(np.isfinite(shape)) or not np.isin(shape[:, 0], (0.0, 1.0)).all():
@@ -265,7 +265,9 @@ class IncrementalGraph:
         self._row: dict[str, int] = {}
         self._features: GrowableRows | None = None          # (n_masks, d) float32: Phi
         self._mid_level: GrowableRows | None = None         # (n_masks, m) float32: only the partition reads it
-        self._shape = GrowableRows((SHAPE_COLUMNS,), np.float32)    # (n_masks, 12) depth-shape: the partition's too
+        # (n_masks, 12) depth-shape columns, the partition's too; None until a sequence comes with them (data
+        # without depth, the mid-level graph), zero rows ("not described") for the masks that came without
+        self._shape: GrowableRows | None = None
         self._mask_sequence = GrowableRows((), np.int64)    # (n_masks,) sequence row of each mask
         self._lengths = GrowableRows((), np.int64)          # (n_sequences,) masks per sequence
         self._cluster = GrowableRows((), np.int64)          # (n_masks,) global cluster of each mask
@@ -317,8 +319,9 @@ class IncrementalGraph:
 
     @property
     def shape(self) -> np.ndarray:
-        """(n_masks, SHAPE_COLUMNS) depth-shape columns of the masks (all 0 for those sent without them)."""
-        return self._shape.view
+        """(n_masks, SHAPE_COLUMNS) depth-shape columns of the masks (all 0 for those sent without them), or
+        (n_masks, 0) while none came with any."""
+        return self._shape.view if self._shape is not None else np.zeros((self.n_masks, 0), np.float32)
 
     @property
     def mask_sequence(self) -> np.ndarray:
@@ -401,7 +404,12 @@ class IncrementalGraph:
             self.video_ids.append(video_id)
         self._features.append(new_features)
         self._mid_level.append(np.concatenate([m for *_, m, _ in fresh]))
-        self._shape.append(np.concatenate([shape for *_, shape in fresh]))
+        if self._shape is None and any(shape is not None for *_, shape in fresh):
+            self._shape = GrowableRows((SHAPE_COLUMNS,), np.float32,
+                                       np.zeros((self.n_masks, SHAPE_COLUMNS), np.float32))
+        if self._shape is not None:
+            self._shape.append(np.concatenate([np.zeros((len(f), SHAPE_COLUMNS), np.float32) if shape is None
+                                               else shape for *_, f, _, shape in fresh]))
         self._mask_sequence.append(local_sequence + start)
         self._lengths.append(lengths)
         self._viewpoints.append(viewpoint_centroids(new_features, local_sequence, len(fresh),
@@ -635,9 +643,9 @@ class IncrementalGraph:
             graph._features = GrowableRows(arrays["features"].shape[1:], np.float32, arrays["features"])
             mid = arrays.get("mid_level", np.zeros((len(arrays["features"]), 0), np.float32))   # none before v3
             graph._mid_level = GrowableRows(mid.shape[1:], np.float32, mid)
-            # none before the depth-shape columns: every mask "not described"
-            shape = arrays.get("shape", np.zeros((len(arrays["features"]), SHAPE_COLUMNS), np.float32))
-            graph._shape = GrowableRows((SHAPE_COLUMNS,), np.float32, shape)
+            shape = arrays.get("shape")    # none before version 5, and (n, 0) while none came
+            if shape is not None and shape.shape[1:] == (SHAPE_COLUMNS,):
+                graph._shape = GrowableRows((SHAPE_COLUMNS,), np.float32, shape)
             graph._viewpoints = GrowableRows(arrays["viewpoints"].shape[1:], np.float32, arrays["viewpoints"])
             graph._mask_sequence = GrowableRows((), np.int64, arrays["mask_sequence"])
             graph._lengths = GrowableRows((), np.int64, arrays["lengths"])

@@ -477,23 +477,23 @@ def _same_partition(a, b):
     return all(len(set(b[a == v])) == 1 for v in set(a)) and len(set(a)) == len(set(b))
 
 
-def test_depth_shape_columns_are_kept_for_the_partition_and_zero_where_none_came(tmp_path):
+def test_depth_shape_columns_are_kept_for_the_partition_and_zero_where_none_came_with_them(tmp_path):
     items = sequences()
     rng = np.random.default_rng(5)
     mids = [rng.normal(size=(len(f), 3)).astype(np.float32) for *_, f in items]
     shapes = []
     for i, (*_, f) in enumerate(items):
         columns = np.zeros((len(f), SHAPE_COLUMNS), np.float32)
-        if i % 3:                                   # every third sequence came without depth
-            columns[:, 0] = 1
-            columns[:, 1:] = rng.normal(size=(len(f), SHAPE_COLUMNS - 1))
-        shapes.append(None if i % 3 == 0 else columns)
+        without = i < 5 or i % 3 == 0              # the first batch and every third sequence came without depth
+        columns[:, 0] = 1
+        columns[:, 1:] = rng.normal(size=(len(f), SHAPE_COLUMNS - 1))
+        shapes.append(None if without else columns)
     graph = incremental([(*item, mid, shape) for item, mid, shape in zip(items, mids, shapes)])
     plain = incremental([(*item, mid) for item, mid in zip(items, mids)])
     expected = np.concatenate([np.zeros((len(f), SHAPE_COLUMNS), np.float32) if s is None else s
                                for (*_, f), s in zip(items, shapes)])
     np.testing.assert_array_equal(graph.shape, expected)
-    assert not plain.shape.any() and plain.shape.shape == (plain.n_masks, SHAPE_COLUMNS)
+    assert plain.shape.shape == (plain.n_masks, 0)                 # none came: none kept
     assert np.array_equal(graph.similarity, plain.similarity)      # the graph is Phi's: shape is not in it
     np.testing.assert_array_equal(graph.label_inputs().shape, expected)
     labels = graph.relabel(graph.features, 3, seed=0).mask_labels
@@ -509,5 +509,6 @@ def test_depth_shape_columns_are_kept_for_the_partition_and_zero_where_none_came
     np.testing.assert_array_equal(IncrementalGraph.load(str(tmp_path / "g.npz"))[0].shape, expected)
     with np.load(str(tmp_path / "g.npz")) as z:     # a state from before them (version 4) reads as undescribed
         np.savez(str(tmp_path / "old.npz"), **{k: z[k] for k in z.files if k != "shape"})
-    old = IncrementalGraph.load(str(tmp_path / "old.npz"))[0]
-    assert old.shape.shape == (graph.n_masks, SHAPE_COLUMNS) and not old.shape.any()
+    assert IncrementalGraph.load(str(tmp_path / "old.npz"))[0].shape.shape == (graph.n_masks, 0)
+    plain.save(str(tmp_path / "plain.npz"))
+    assert IncrementalGraph.load(str(tmp_path / "plain.npz"))[0].shape.shape == (plain.n_masks, 0)
