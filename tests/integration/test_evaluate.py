@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from common.recording import iter_recording
+from common.types import Segment
 from rws.cli import main
 from rws.evaluate import METHODS, MaskSet, MethodParams, NoMasksError, collect_masks, run_methods
 from rws.testing import datasets as dataset_fixtures
@@ -159,6 +160,45 @@ def test_eval_on_a_published_layout_in_both_modes(rendered_turntable, tmp_path, 
     assert per_frame["all_found"] == pytest.approx(auto["segmentation"]["recall"])
     for mode in (given, auto):
         assert set(mode["methods"]) == set(METHODS)      # the paper's six rows and the four added since
+
+
+def test_rgbd_object_crops_give_the_depth_shape_columns_of_the_full_frames(rendered_turntable, tmp_path):
+    """The Washington layout's crops (depth crop + _loc.txt) back-project like the frames they were cut from.
+
+    The reader assumes RGB-D Object's Kinect (f = 570.3 px, centre (320, 240), _loc.txt 1-based: a crop's
+    centre at 320 - x) where the render has f = 576 px and its centre at 319.5 - x in the crop: the crop's points
+    are then the full frame's scaled by 576 / 570.3 across the view and looked at from half a pixel aside, so each
+    log extent differs by about log(576 / 570.3) = 0.0099 and the D2 histogram (distances over the largest extent,
+    so the scale cancels) only by pairs on a bin's edge."""
+    from services.recorder.datasets import open_dataset
+    from services.segmenter.shape import segment_shape_columns
+    root = str(tmp_path / "rgbd")
+    assert dataset_fixtures.recording_to_rgbd_object(rendered_turntable, root) == 32
+
+    def columns(frame, gt):
+        segment = Segment.from_full_mask(frame.video_id, frame.index, gt.instance_mask > 0)   # one object a frame
+        return segment_shape_columns(frame, [segment])[0]
+
+    # a crop is found again by its corner in the frame and its mask's area (the layout sorts videos by name)
+    full = {}
+    for frame, gt in iter_recording(rendered_turntable):
+        mask = gt.instance_mask > 0
+        x0, y0, _, _ = dataset_fixtures.crop_window(mask)
+        full[(x0, y0, int(mask.sum()))] = columns(frame, gt)
+    crops = {}
+    for frame, gt in open_dataset("rgbd-object", root).iter_frames():
+        i = frame.intrinsics
+        corner = int(round(320 - i.cx)), int(round(240 - i.cy))
+        crops[corner + (int((gt.instance_mask > 0).sum()),)] = columns(frame, gt)
+    assert len(full) == len(crops) == 32 and set(full) == set(crops)
+    full, crops = np.array([full[k] for k in sorted(full)]), np.array([crops[k] for k in sorted(full)])
+    assert np.all(full[:, 0] == 1) and np.all(crops[:, 0] == 1)                    # every mask described
+    np.testing.assert_allclose(crops[:, 1:4], full[:, 1:4], atol=0.0099 + 1e-3)
+    assert np.abs(crops[:, 4:] - full[:, 4:]).max() < 0.05
+    # and rws eval's collection reads them from the layout for every mask
+    masks = collect_masks(open_dataset("rgbd-object", root).iter_frames(), "given",
+                          make_extractor("efficientnet-lite0"), min_sequence_length=2)
+    assert masks.shape.shape == (32, 12) and np.all(masks.shape[:, 0] == 1)
 
 
 def test_weighted_graph_beats_kmeans_end_to_end(tmp_path):
