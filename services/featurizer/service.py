@@ -11,7 +11,6 @@ import argparse
 import sys
 import time
 
-
 from common.params import add_params, params_from_args
 from common.threads import COMPUTE
 from common.runtime import FEATURES_CACHE, SEGMENTS_CACHE, Received, Service, add_service_arguments, run_service

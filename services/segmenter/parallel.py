@@ -5,9 +5,9 @@ this module by name.
 """
 from __future__ import annotations
 
-from common.threads import LIGHT, apply_thread_policy
 import numpy as np
 
+from common.threads import LIGHT, apply_thread_policy
 from common.types import Frame, Segment
 from services.segmenter.segment import SegmenterParams
 from services.segmenter.shape import segment_and_describe
